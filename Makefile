@@ -1,0 +1,42 @@
+# scanloc developer commands. `make serve` and `make test` are all a fresh machine needs.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_SCENE := models/.demo-scene
+DEMO_MAP := models/demo
+PORT ?= 8000
+
+.PHONY: setup test lint typecheck serve demo-map bench clean openapi
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@bash scripts/setup.sh "$(PY)" "$(VENV)"
+	@touch $(STAMP)
+
+lint: setup
+	$(BIN)/ruff check core app tests bench
+
+typecheck: setup
+	$(BIN)/mypy
+
+test: setup lint typecheck
+	$(BIN)/pytest
+
+demo-map: setup
+	@test -f $(DEMO_MAP)/map.json || ( \
+	  $(BIN)/scanloc demo-scene $(DEMO_SCENE) --seed 0 && \
+	  $(BIN)/scanloc build-map $(DEMO_SCENE) --out $(DEMO_MAP) --preset fast )
+
+serve: demo-map
+	@bash scripts/serve.sh "$(BIN)" "$(DEMO_SCENE)" "$(PORT)"
+
+openapi: setup
+	$(BIN)/python -m app.openapi_export openapi/openapi.json
+
+bench: setup
+	$(BIN)/python bench/bench_localize.py --help
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

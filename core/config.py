@@ -1,0 +1,26 @@
+"""Stage configs: each stage module owns a documented ``DEFAULT_CONFIG``; presets are
+named partial overrides merged on top (hloc style). Unknown keys are rejected so a
+typo in a preset or a request never passes silently.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+from core.errors import InvalidInputError
+
+
+def merge_config(default: Mapping[str, Any], override: Mapping[str, Any] | None,
+                 where: str = "config") -> dict[str, Any]:
+    """Deep-merge ``override`` onto a copy of ``default``; unknown keys raise."""
+    out = copy.deepcopy(dict(default))
+    for key, value in (override or {}).items():
+        if key not in out:
+            raise InvalidInputError(f"unknown option {where}.{key}; known: {sorted(out)}")
+        if isinstance(out[key], dict) and isinstance(value, Mapping):
+            out[key] = merge_config(out[key], value, f"{where}.{key}")
+        else:
+            out[key] = copy.deepcopy(value)
+    return out

@@ -1,0 +1,1 @@
+"""Importers that write scene directories from other datasets."""
