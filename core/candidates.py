@@ -1,0 +1,109 @@
+"""The fast preset's candidate stage: a shortlist of 3D keypoints per query keypoint, so the
+Descriptor-Matcher scores a few pairs per 2D keypoint instead of all N3.
+
+The index holds the training images' SIFT descriptors that the training set attached to each
+3D keypoint (its positives), at most ``max_per_keypoint`` per keypoint; a query descriptor's
+``k`` nearest neighbours (faiss HNSW, or exact search) name the candidate 3D keypoints. The
+Descriptor-Matcher still decides which candidates match.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from core.config import merge_config
+from core.errors import InvalidInputError, MapFormatError
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "enabled": False,          # paper preset: no shortlist (exhaustive product matching)
+    "k": 8,                    # nearest training descriptors per query keypoint
+    "max_per_keypoint": 6,     # training descriptors kept per 3D keypoint
+    "index": "hnsw",           # "hnsw" (faiss IndexHNSWFlat) or "flat" (exact)
+    "hnsw_m": 32,
+    "ef_construction": 80,
+    "ef_search": 48,
+    "seed": 0,
+}
+
+
+@dataclass(frozen=True)
+class CandidateIndex:
+    """``desc`` (M, 128) float32 training descriptors, ``kp3d`` (M,) their 3D keypoints."""
+
+    desc: np.ndarray
+    kp3d: np.ndarray
+    config: dict[str, Any]
+    index: Any  # faiss index over desc
+
+    @classmethod
+    def build(cls, pos_desc2d: np.ndarray, pos_kp3d: np.ndarray,
+              config: Mapping[str, Any] | None = None) -> CandidateIndex:
+        cfg = merge_config(DEFAULT_CONFIG, config, "candidates")
+        if len(pos_desc2d) == 0:
+            raise InvalidInputError("no training descriptors to index")
+        rng = np.random.default_rng(int(cfg["seed"]))
+        order = rng.permutation(len(pos_kp3d))
+        kp = pos_kp3d[order]
+        srt = np.argsort(kp, kind="stable")
+        kp_s = kp[srt]
+        rank = np.arange(len(kp_s)) - np.searchsorted(kp_s, kp_s)
+        keep = np.sort(order[srt[rank < int(cfg["max_per_keypoint"])]])
+        desc = np.ascontiguousarray(pos_desc2d[keep], np.float32)
+        return cls(desc, pos_kp3d[keep].astype(np.int64), cfg, _make_index(desc, cfg))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        import faiss
+
+        return {"cand_desc": self.desc, "cand_kp3d": self.kp3d,
+                "cand_index": faiss.serialize_index(self.index)}
+
+    @classmethod
+    def from_arrays(cls, a: Mapping[str, np.ndarray], config: Mapping[str, Any]) -> CandidateIndex:
+        import faiss
+
+        cfg = merge_config(DEFAULT_CONFIG, config, "candidates")
+        try:
+            desc, kp = a["cand_desc"].astype(np.float32), a["cand_kp3d"].astype(np.int64)
+            index = faiss.deserialize_index(np.ascontiguousarray(a["cand_index"], np.uint8))
+        except (KeyError, RuntimeError) as e:
+            raise MapFormatError(f"candidate index is missing or corrupt: {e}") from e
+        if index.ntotal != len(desc) or len(kp) != len(desc):
+            raise MapFormatError("candidate index does not match its descriptors")
+        if cfg["index"] == "hnsw":
+            index.hnsw.efSearch = int(cfg["ef_search"])
+        return cls(desc, kp, cfg, index)
+
+    def search(self, query: np.ndarray, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate pairs (i2, i3), unique, for query descriptors (N2, 128)."""
+        k = int(k or self.config["k"])
+        if len(query) == 0:
+            e = np.zeros(0, np.int64)
+            return e, e
+        _, nn = self.index.search(np.ascontiguousarray(query, np.float32), k)
+        i2 = np.repeat(np.arange(len(query)), k)
+        flat = nn.reshape(-1)
+        ok = flat >= 0
+        i2, i3 = i2[ok], self.kp3d[flat[ok]]
+        key = np.unique(i2 * (int(self.kp3d.max()) + 1) + i3)
+        n3 = int(self.kp3d.max()) + 1
+        return key // n3, key % n3
+
+
+def _make_index(desc: np.ndarray, cfg: Mapping[str, Any]) -> Any:
+    import faiss
+
+    d = desc.shape[1]
+    if cfg["index"] == "flat":
+        index = faiss.IndexFlatL2(d)
+    elif cfg["index"] == "hnsw":
+        index = faiss.IndexHNSWFlat(d, int(cfg["hnsw_m"]))
+        index.hnsw.efConstruction = int(cfg["ef_construction"])
+        index.hnsw.efSearch = int(cfg["ef_search"])
+    else:
+        raise InvalidInputError(f"candidates.index must be 'hnsw' or 'flat', got {cfg['index']}")
+    index.add(desc)
+    return index

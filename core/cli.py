@@ -1,0 +1,134 @@
+"""The scanloc command line. Errors print one line on stderr and exit non-zero."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from core.errors import ScanlocError
+
+
+def _progress(stage: str, frac: float) -> None:
+    print(f"[{frac * 100:5.1f}%] {stage}", file=sys.stderr, flush=True)
+
+
+def _json_safe(o: Any) -> Any:
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, dict):
+        return {k: _json_safe(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_json_safe(v) for v in o]
+    return o
+
+
+def cmd_import_7scenes(a: argparse.Namespace) -> int:
+    from core.importers.sevenscenes import import_7scenes, parse_slice
+
+    rep = import_7scenes(Path(a.src), Path(a.scene), parse_slice(a.train), parse_slice(a.query),
+                         voxel_size=a.voxel_size, progress=_progress)
+    print(json.dumps(rep.__dict__, default=str))
+    return 0
+
+
+def cmd_demo_scene(a: argparse.Namespace) -> int:
+    from core.synthetic import make_demo_scene
+
+    make_demo_scene(Path(a.scene), seed=a.seed)
+    print(f"wrote demo scene to {a.scene}", file=sys.stderr)
+    return 0
+
+
+def cmd_build_map(a: argparse.Namespace) -> int:
+    from core.mapbuild import build_map
+
+    overrides = json.loads(a.config) if a.config else None
+    rep = build_map(a.scene, a.out, preset=a.preset, overrides=overrides, progress=_progress)
+    print(json.dumps(rep.__dict__, default=str))
+    return 0
+
+
+def cmd_localize(a: argparse.Namespace) -> int:
+    from core.geometry import Camera
+    from core.localize import localize_image
+    from core.mapio import load_map
+    from core.scenes import load_image
+
+    t0 = time.perf_counter()
+    m = load_map(a.map_dir)
+    t_load = (time.perf_counter() - t0) * 1e3
+    img = load_image(Path(a.image))
+    cam = Camera(a.fx, a.fy, a.cx, a.cy, img.shape[1], img.shape[0])
+    res = localize_image(m, img, cam)
+    out = res.to_dict() | {"map_id": m.map_id, "map_version": m.version}
+    out["timings_ms"] = dict(out["timings_ms"], map_load=t_load)
+    print(json.dumps(_json_safe(out)))
+    return 0 if res.success else 3
+
+
+def cmd_evaluate(a: argparse.Namespace) -> int:
+    from core.evaluate import evaluate
+    from core.mapio import load_map
+    from core.metrics import format_table
+
+    m = load_map(a.map_dir)
+    res = evaluate(m, a.scene, split=a.split, progress=_progress)
+    print(format_table(res["summary"]))
+    if a.json:
+        Path(a.json).write_text(json.dumps(_json_safe(res), indent=1))
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scanloc", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("import-7scenes", help="fuse 7-Scenes RGB-D frames into a scene dir")
+    s.add_argument("src")
+    s.add_argument("scene")
+    s.add_argument("--train", required=True, help="frame slice A:B:STEP")
+    s.add_argument("--query", required=True, help="frame slice C:D:STEP")
+    s.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
+    s.set_defaults(fn=cmd_import_7scenes)
+    s = sub.add_parser("demo-scene", help="write the synthetic demo scene")
+    s.add_argument("scene")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=cmd_demo_scene)
+    s = sub.add_parser("build-map", help="build a map from a scene's train split")
+    s.add_argument("scene")
+    s.add_argument("--out", required=True, help="map directory (its name is the map id)")
+    s.add_argument("--preset", default="paper", help="paper | fast")
+    s.add_argument("--config", help="JSON overrides, e.g. '{\"pose\": {\"threshold_px\": 6}}'")
+    s.set_defaults(fn=cmd_build_map)
+    s = sub.add_parser("localize", help="localize one image; prints one JSON pose")
+    s.add_argument("map_dir")
+    s.add_argument("image")
+    for k in ("fx", "fy", "cx", "cy"):
+        s.add_argument(f"--{k}", type=float, required=True)
+    s.set_defaults(fn=cmd_localize)
+    s = sub.add_parser("evaluate", help="localize a split and print the paper-style table")
+    s.add_argument("map_dir")
+    s.add_argument("scene")
+    s.add_argument("--split", default="query")
+    s.add_argument("--json", help="write summary + per-query records here")
+    s.set_defaults(fn=cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    try:
+        return int(a.fn(a))
+    except ScanlocError as e:
+        print(f"scanloc: error: {e.message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""Evaluation: localize every image of a scene split and summarise (paper protocol)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from core.errors import SceneFormatError
+from core.localize import localize_image
+from core.mapio import Map
+from core.metrics import pose_errors, summarize
+from core.scenes import load_image, read_scene
+
+
+def evaluate(m: Map, scene_dir: str | Path, split: str = "query",
+             overrides: Mapping[str, Any] | None = None,
+             progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
+    """Returns {"summary": ..., "queries": [...]}; latency is in-process, decode included."""
+    scene = read_scene(scene_dir)
+    images = scene.split(split)
+    if not images:
+        raise SceneFormatError(f"the scene has no images in split {split!r}")
+    records, pos, rot, lat, ok = [], [], [], [], []
+    for i, im in enumerate(images):
+        if progress:
+            progress(f"localizing {im.file}", i / len(images))
+        t0 = time.perf_counter()
+        img = load_image(im.path)
+        res = localize_image(m, img, im.camera, overrides)
+        ms = (time.perf_counter() - t0) * 1e3
+        gt = im.cam_from_world
+        dp, dr = pose_errors(gt, res.cam_from_world if res.success else None)
+        rec = {"file": im.file, "position_error_m": dp, "rotation_error_deg": dr,
+               "latency_ms": ms} | res.to_dict()
+        records.append(rec)
+        pos.append(dp)
+        rot.append(dr)
+        lat.append(ms)
+        ok.append(res.success)
+    return {"summary": summarize(pos, rot, lat, ok), "queries": records}

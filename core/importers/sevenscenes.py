@@ -1,0 +1,423 @@
+"""Import 7-Scenes style RGB-D frames into a scene directory (see SCENE_FORMAT.md).
+
+Input: ``frame-XXXXXX.color.jpg`` (640x480), ``frame-XXXXXX.depth.png`` (uint16 mm; 0 and
+65535 = no reading) and ``frame-XXXXXX.pose.txt`` (4x4 world_from_cam of the *depth* camera,
+metres). Depth intrinsics: fx = fy = 585, cx = 320, cy = 240 px.
+
+Colour and depth are not registered. The colour camera is modelled as a pinhole
+(fx, fy, cx, cy) with the depth camera's orientation and its centre displaced by a small
+baseline: ``x_colour = x_depth + (tx, ty, 0)`` (metres, depth camera axes). A depth pixel
+(u, v) at depth z therefore lands at ``u_c = fx * ((u - 320) / 585 + tx / z) + cx`` (same for
+v with fy, cy, ty) in the colour image. ``measure_color_registration`` fits these parameters
+by aligning depth discontinuities with colour-image edges (truncated chamfer distance to
+Canny edges, coarse grid over (cx, cy) then Nelder-Mead over all parameters).
+
+Measured on redkitchen (36 frames, 0-699 every 20th): fx = fy = 526.2, cx = 321.9,
+cy = 235.7 px, (tx, ty) = (-2.9, +0.8) cm, mean edge distance 2.24 px. A parallax-free
+model (baseline fixed to 0, the README's model) fits best at f = 530.0, cx = 311.9,
+cy = 238.6 px with 2.42 px (README figure 525 / 315.5 / 237.3: 2.70 px); its best cx drifts
+from 308 px for edges at 1 m to 316 px at 3 m, which is the ~3 cm Kinect IR-RGB baseline.
+Held-out frames confirm the baseline model (2.37 vs 2.55 px and 2.13 vs 2.30 px). With
+the baseline, the scene's colour-camera pose is the depth camera's pose shifted by
+(tx, ty, 0); ``color_baseline=False`` keeps the depth pose and a parallax-free model.
+
+The train frames' depth is fused into one coloured cloud averaged per voxel; query frames
+only contribute their image and pose. Rotations are projected to SO(3) (the ground truth
+carries a ~1e-4 scale error) keeping the camera centre.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import minimize
+
+from core.errors import InvalidInputError, SceneFormatError
+from core.geometry import Camera, Pose
+from core.scenes import PointCloud, image_record, write_scene
+
+DEPTH_F, DEPTH_CX, DEPTH_CY = 585.0, 320.0, 240.0
+WIDTH, HEIGHT = 640, 480
+Z_MIN, Z_MAX = 0.3, 4.0  # metres kept from the depth maps
+EDGE_MARGIN = 2  # px: drop depth pixels this close to a discontinuity (flying pixels)
+JUMP_REL = 0.04  # a neighbour differing by more than this fraction of z is a discontinuity
+_FRAME_RE = re.compile(r"^frame-(\d{6})\.color\.jpg$")
+_KEY_BITS, _KEY_OFF = 21, 1 << 20
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class ColorRegistration:
+    """Colour camera in the depth camera's frame: pinhole (px) plus baseline (tx, ty) metres."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    tx: float = 0.0
+    ty: float = 0.0
+
+    def camera(self, width: int = WIDTH, height: int = HEIGHT) -> Camera:
+        return Camera(self.fx, self.fy, self.cx, self.cy, width, height)
+
+    def color_pose(self, depth_pose: Pose) -> Pose:
+        """cam_from_world of the colour camera from the depth camera's."""
+        return Pose(depth_pose.R, depth_pose.t + np.array([self.tx, self.ty, 0.0]))
+
+    def color_pixels(self, u: np.ndarray, v: np.ndarray, z: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Depth pixels (u, v) px at depth z m (same shapes) -> colour pixels (u_c, v_c)."""
+        uc = self.fx * ((u - DEPTH_CX) / DEPTH_F + self.tx / z) + self.cx
+        vc = self.fy * ((v - DEPTH_CY) / DEPTH_F + self.ty / z) + self.cy
+        return uc, vc
+
+
+#: Measured on redkitchen (see module docstring); used when measurement is off or fails.
+DEFAULT_REGISTRATION = ColorRegistration(526.2, 526.2, 321.9, 235.7, -0.029, 0.008)
+#: The same data fitted without baseline (parallax-free colour camera).
+DEFAULT_REGISTRATION_NO_BASELINE = ColorRegistration(530.0, 530.0, 311.9, 238.6)
+
+
+@dataclass(frozen=True)
+class ImportReport:
+    """Outcome of ``import_7scenes``; ``color_intrinsics`` = (fx, fy, cx, cy) px,
+    ``color_offset`` = colour camera minus depth camera translation (tx, ty, tz) metres."""
+
+    n_train: int
+    n_query: int
+    n_points: int
+    color_intrinsics: tuple[float, float, float, float]
+    seconds: float
+    color_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    registration_measured: bool = False
+
+
+def parse_slice(text: str) -> slice:
+    """Parse ``"A:B:STEP"`` (python slice syntax over frame numbers; ``"A"`` = one frame).
+
+    Start/stop must be non-negative integers and step positive; stop may be omitted
+    (= to the last frame). Raises InvalidInputError on anything else.
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise InvalidInputError("frame slice is empty; expected 'A:B' or 'A:B:STEP'")
+    parts = [p.strip() for p in text.strip().split(":")]
+    if len(parts) > 3:
+        raise InvalidInputError(f"frame slice {text!r} has more than three fields")
+    try:
+        vals = [int(p) if p else None for p in parts]
+    except ValueError as e:
+        raise InvalidInputError(f"frame slice {text!r}: fields must be integers") from e
+    if len(vals) == 1:
+        if vals[0] is None:
+            raise InvalidInputError(f"frame slice {text!r} is empty")
+        vals = [vals[0], vals[0] + 1]
+    start, stop = vals[0], vals[1]
+    step = vals[2] if len(vals) == 3 else None
+    if any(x is not None and x < 0 for x in (start, stop)):
+        raise InvalidInputError(f"frame slice {text!r}: frame numbers must be >= 0")
+    if step is not None and step <= 0:
+        raise InvalidInputError(f"frame slice {text!r}: step must be positive")
+    if start is not None and stop is not None and stop <= start:
+        raise InvalidInputError(f"frame slice {text!r} selects no frames (stop <= start)")
+    return slice(start, stop, step)
+
+
+def list_frames(src: Path) -> list[int]:
+    """Sorted frame numbers that have a colour image in ``src``."""
+    if not src.is_dir():
+        raise SceneFormatError(f"7-Scenes source directory not found: {src}")
+    frames = sorted(int(m.group(1)) for p in src.iterdir() if (m := _FRAME_RE.match(p.name)))
+    if not frames:
+        raise SceneFormatError(f"no frame-XXXXXX.color.jpg frames in {src}")
+    return frames
+
+
+def _select(src: Path, frames: list[int], sl: slice, what: str, need_depth: bool) -> list[int]:
+    start = 0 if sl.start is None else sl.start
+    stop = frames[-1] + 1 if sl.stop is None else sl.stop
+    wanted = list(range(start, stop, sl.step or 1))
+    if not wanted:
+        raise InvalidInputError(f"{what} slice {sl} selects no frames")
+    have = set(frames)
+    suffixes = (".pose.txt", ".depth.png") if need_depth else (".pose.txt",)
+    missing = [n for n in wanted if n not in have
+               or not all((src / f"frame-{n:06d}{s}").is_file() for s in suffixes)]
+    if missing:
+        raise SceneFormatError(
+            f"{len(missing)} {what} frames are missing in {src} (colour, pose"
+            f"{', depth' if need_depth else ''}), e.g. frame {missing[0]}; "
+            f"available: {frames[0]}-{frames[-1]}")
+    return wanted
+
+
+def read_pose(src: Path, n: int) -> Pose:
+    """Orthonormalised cam_from_world (depth camera) of frame ``n``."""
+    path = src / f"frame-{n:06d}.pose.txt"
+    try:
+        T = np.loadtxt(path, dtype=np.float64)
+    except (OSError, ValueError) as e:
+        raise SceneFormatError(f"cannot read pose {path}: {e}") from e
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise SceneFormatError(f"pose {path} must be a finite 4x4 matrix, got {T.shape}")
+    return Pose.from_world_from_cam(T).orthonormalized()
+
+
+def read_frame(src: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(colour (480, 640, 3) uint8 BGR, depth (480, 640) float32 metres, 0 = invalid)."""
+    color = cv2.imread(str(src / f"frame-{n:06d}.color.jpg"), cv2.IMREAD_COLOR)
+    raw = cv2.imread(str(src / f"frame-{n:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
+    if color is None or raw is None:
+        raise SceneFormatError(f"frame {n} in {src}: colour or depth image unreadable")
+    if color.shape[:2] != (HEIGHT, WIDTH) or raw.shape != (HEIGHT, WIDTH) or raw.dtype != np.uint16:
+        raise SceneFormatError(f"frame {n}: expected 640x480 colour and uint16 depth, got "
+                               f"{color.shape} and {raw.shape} {raw.dtype}")
+    z = raw.astype(np.float32) * np.float32(1e-3)
+    z[(raw == 0) | (raw == 65535) | (z < Z_MIN) | (z > Z_MAX)] = 0.0
+    return color, z
+
+
+def _depth_edges(z: np.ndarray) -> np.ndarray:
+    """Foreground side of depth discontinuities: (M, 3) rows (u px, v px, z m)."""
+    out = []
+    for dy, dx in ((0, 1), (1, 0)):
+        a, b = z[: HEIGHT - dy, : WIDTH - dx], z[dy:, dx:]
+        ok = (a > 0) & (b > 0)
+        jump = ok & (np.abs(a - b) > np.maximum(0.1, 0.1 * np.minimum(a, b)))
+        for side, near, (oy, ox) in ((jump & (a < b), a, (0, 0)), (jump & (b < a), b, (dy, dx))):
+            ys, xs = np.nonzero(side)
+            out.append(np.c_[xs + ox, ys + oy, near[side]])
+    return np.concatenate(out).astype(np.float64)
+
+
+def _edge_cost(reg: ColorRegistration, data: list[tuple[np.ndarray, np.ndarray]],
+               trunc: float = 6.0) -> float:
+    """Mean truncated distance (px) from registered depth edges to the nearest colour edge."""
+    total, count = 0.0, 0
+    for dist, e in data:
+        uc, vc = reg.color_pixels(e[:, 0], e[:, 1], e[:, 2])
+        m = (uc >= 0) & (uc < WIDTH - 1) & (vc >= 0) & (vc < HEIGHT - 1)
+        if not m.any():
+            continue
+        val = cv2.remap(dist, uc[m].astype(np.float32)[None], vc[m].astype(np.float32)[None],
+                        cv2.INTER_LINEAR)
+        total += float(np.minimum(val, trunc).sum())
+        count += int(m.sum())
+    return total / count if count else float("inf")
+
+
+def measure_color_registration(src: Path, frames: list[int], baseline: bool = True,
+                               ) -> tuple[ColorRegistration, float]:
+    """Fit the colour registration on ``frames``; returns (registration, mean edge px).
+
+    Raises InvalidInputError if the frames have too few depth discontinuities (< 500).
+    """
+    data = []
+    for n in frames:
+        color, z = read_frame(src, n)
+        grey = cv2.GaussianBlur(cv2.cvtColor(color, cv2.COLOR_BGR2GRAY), (5, 5), 1.0)
+        edges = cv2.Canny(grey, 30, 90)
+        data.append((cv2.distanceTransform(255 - edges, cv2.DIST_L2, 5), _depth_edges(z)))
+    if sum(len(e) for _, e in data) < 500:
+        raise InvalidInputError("too few depth discontinuities to measure colour registration")
+    f0 = 525.0
+    grid = [(_edge_cost(ColorRegistration(f0, f0, cx, cy), data), cx, cy)
+            for cx in np.arange(306.0, 334.1, 2.0) for cy in np.arange(226.0, 254.1, 2.0)]
+    _, cx0, cy0 = min(grid)
+
+    def unpack(q: np.ndarray) -> ColorRegistration:
+        tx, ty = (q[3] / 100.0, q[4] / 100.0) if baseline else (0.0, 0.0)
+        return ColorRegistration(float(q[0]), float(q[0]), float(q[1]), float(q[2]), tx, ty)
+
+    def cost(q: np.ndarray) -> float:
+        # plausible bounds: f 490-560 px, centre within 30 px, baseline within 6 cm
+        if abs(q[0] - 525) > 35 or abs(q[1] - 320) > 30 or abs(q[2] - 240) > 30 or (
+                baseline and max(abs(q[3]), abs(q[4])) > 6):
+            return 1e9
+        return _edge_cost(unpack(q), data)
+
+    start = np.array([f0, cx0, cy0, 0.0, 0.0][: 5 if baseline else 3])
+    simplex = np.vstack([start, start + np.diag([5.0, 3.0, 3.0, -2.0, -2.0][: len(start)])])
+    res = minimize(cost, start, method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "xatol": 0.02, "fatol": 1e-5,
+                            "maxiter": 2000})
+    return unpack(res.x), float(res.fun)
+
+
+def _valid_mask(z: np.ndarray) -> np.ndarray:
+    """Pixels with depth and no discontinuity within EDGE_MARGIN px (drops flying pixels)."""
+    k = np.ones((2 * EDGE_MARGIN + 1,) * 2, np.uint8)
+    zmax = cv2.dilate(z, k)
+    zmin = cv2.erode(z, k)  # invalid neighbours (0) make zmin 0 -> dropped as well
+    return (z > 0) & (zmax - z <= JUMP_REL * z) & (z - zmin <= JUMP_REL * z)
+
+
+_U, _V = np.meshgrid(np.arange(WIDTH, dtype=np.float32), np.arange(HEIGHT, dtype=np.float32))
+
+
+def frame_points(color: np.ndarray, z: np.ndarray, pose: Pose, reg: ColorRegistration
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project one frame: world xyz (N, 3) float64 metres, rgb (N, 3) float32 0-255."""
+    zz = np.where(z > 0, z, np.float32(1.0))
+    uc, vc = reg.color_pixels(_U, _V, zz)
+    uc, vc = uc.astype(np.float32), vc.astype(np.float32)
+    m = _valid_mask(z) & (uc >= 0) & (uc <= WIDTH - 1) & (vc >= 0) & (vc <= HEIGHT - 1)
+    sampled = cv2.remap(color, uc, vc, cv2.INTER_LINEAR)
+    rgb = sampled[m][:, ::-1].astype(np.float32)
+    zm = z[m].astype(np.float64)
+    xc = np.stack([(_U[m] - DEPTH_CX) / DEPTH_F * zm, (_V[m] - DEPTH_CY) / DEPTH_F * zm, zm], 1)
+    return xc @ pose.R + pose.center, rgb  # X_w = R^T (X_c - t)
+
+
+class VoxelAccumulator:
+    """Running per-voxel sums of xyz (metres) and rgb, with the number of frames per voxel.
+
+    Each ``add`` reduces one frame to its voxels; frames are buffered and merged into
+    the totals when the buffer outgrows them (amortised, memory ~ 70 B per voxel).
+    """
+
+    def __init__(self, voxel_size: float) -> None:
+        if not (np.isfinite(voxel_size) and voxel_size > 0):
+            raise InvalidInputError(f"voxel_size must be a positive number of metres, "
+                                    f"got {voxel_size}")
+        self.voxel_size = float(voxel_size)
+        self._keys = np.empty(0, np.int64)
+        self._sums = np.empty((0, 7), np.float64)  # x y z r g b n_points
+        self._views = np.empty(0, np.int32)
+        self._buf: list[tuple[np.ndarray, np.ndarray]] = []
+        self._buf_len = 0
+
+    def add(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
+        """Add one frame's points: xyz (N, 3) metres, rgb (N, 3) 0-255."""
+        if len(xyz) == 0:
+            return
+        idx = np.floor(xyz / self.voxel_size).astype(np.int64)
+        if np.abs(idx).max() >= _KEY_OFF:
+            raise InvalidInputError("points too far from the origin for this voxel size")
+        idx += _KEY_OFF
+        keys = (idx[:, 0] << (2 * _KEY_BITS)) | (idx[:, 1] << _KEY_BITS) | idx[:, 2]
+        uk, inv = np.unique(keys, return_inverse=True)
+        sums = np.empty((len(uk), 7))
+        for c, col in enumerate((*xyz.T, *rgb.T)):
+            sums[:, c] = np.bincount(inv, weights=col, minlength=len(uk))
+        sums[:, 6] = np.bincount(inv, minlength=len(uk))
+        self._buf.append((uk, sums))
+        self._buf_len += len(uk)
+        if self._buf_len > max(len(self._keys), 2_000_000):
+            self._merge()
+
+    def _merge(self) -> None:
+        if not self._buf:
+            return
+        keys = np.concatenate([self._keys, *(k for k, _ in self._buf)])
+        sums = np.concatenate([self._sums, *(s for _, s in self._buf)])
+        views = np.concatenate([self._views, *(np.ones(len(k), np.int32) for k, _ in self._buf)])
+        self._buf, self._buf_len = [], 0
+        uk, inv = np.unique(keys, return_inverse=True)
+        self._sums = np.stack([np.bincount(inv, weights=c, minlength=len(uk)) for c in sums.T], 1)
+        self._views = np.bincount(inv, weights=views, minlength=len(uk)).astype(np.int32)
+        self._keys = uk
+
+    def cloud(self, min_views: int = 1) -> PointCloud:
+        """Voxel means (xyz float64 m, rgb uint8) of voxels seen in >= min_views frames."""
+        self._merge()
+        keep = self._views >= min_views
+        s = self._sums[keep]
+        mean = s[:, :6] / s[:, 6:7]
+        return PointCloud(mean[:, :3].copy(),
+                          np.clip(np.rint(mean[:, 3:]), 0, 255).astype(np.uint8))
+
+
+def _prefetch(src: Path, frames: list[int]) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """Decode frames in a background thread (cv2 releases the GIL) while the caller fuses."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        pending = deque(pool.submit(read_frame, src, n) for n in frames[:4])
+        for i, n in enumerate(frames):
+            if i + 4 < len(frames):
+                pending.append(pool.submit(read_frame, src, frames[i + 4]))
+            color, z = pending.popleft().result()
+            yield n, color, z
+
+
+def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size: float = 0.01,
+                   fuse_every: int = 1, measure_registration: bool = True,
+                   progress: Progress | None = None, min_views: int = 2,
+                   color_baseline: bool = True) -> ImportReport:
+    """Import frames of ``src`` into scene directory ``dst``; returns an ImportReport.
+
+    ``train`` / ``query``: slices over frame numbers (see ``parse_slice``); they must not
+    share frames (neighbouring frames are near-duplicates: keep a gap). Every
+    ``fuse_every``-th train frame is fused at ``voxel_size`` metres; voxels seen in fewer
+    than ``min_views`` fused frames are dropped (capped at the number of fused frames).
+    The colour registration is measured on up to 16 train frames, or taken from
+    DEFAULT_REGISTRATION (or the no-baseline variant) when ``measure_registration`` is off.
+    ``progress(stage, fraction)`` is called with stages registration, fusion, writing.
+    """
+    t0 = time.perf_counter()
+    src, dst = Path(src), Path(dst)
+    report = progress or (lambda stage, frac: None)
+    if fuse_every < 1 or min_views < 1:
+        raise InvalidInputError("fuse_every and min_views must be >= 1")
+    frames = list_frames(src)
+    train_ids = _select(src, frames, train, "train", need_depth=True)
+    query_ids = _select(src, frames, query, "query", need_depth=False)
+    both = sorted(set(train_ids) & set(query_ids))
+    if both:
+        raise InvalidInputError(f"{len(both)} frames are both train and query, e.g. {both[0]}")
+    if src.resolve() == dst.resolve():
+        raise InvalidInputError("destination must differ from the source directory")
+
+    reg = DEFAULT_REGISTRATION if color_baseline else DEFAULT_REGISTRATION_NO_BASELINE
+    measured = False
+    if measure_registration:
+        report("registration", 0.0)
+        pick = np.linspace(0, len(train_ids) - 1, min(16, len(train_ids))).round().astype(int)
+        try:
+            reg, _ = measure_color_registration(src, [train_ids[i] for i in pick],
+                                                baseline=color_baseline)
+            measured = True
+        except InvalidInputError:
+            pass  # featureless frames: keep the default registration
+        report("registration", 1.0)
+
+    fuse_ids = train_ids[::fuse_every]
+    acc = VoxelAccumulator(voxel_size)
+    for k, (n, color, z) in enumerate(_prefetch(src, fuse_ids)):
+        acc.add(*frame_points(color, z, read_pose(src, n), reg))
+        report("fusion", (k + 1) / len(fuse_ids))
+    cloud = acc.cloud(min(min_views, len(fuse_ids)))
+    if len(cloud) == 0:
+        raise SceneFormatError("no valid depth in the train frames: the cloud is empty")
+
+    report("writing", 0.0)
+    (dst / "images").mkdir(parents=True, exist_ok=True)
+    cam = reg.camera()
+    records: list[dict[str, object]] = []
+    ids = [(n, "train") for n in train_ids] + [(n, "query") for n in query_ids]
+    for k, (n, split) in enumerate(ids):
+        name = f"images/frame-{n:06d}.color.jpg"
+        shutil.copyfile(src / f"frame-{n:06d}.color.jpg", dst / name)
+        rec = image_record(name, split, cam, reg.color_pose(read_pose(src, n)))
+        rec["frame"] = n
+        records.append(rec)
+        if k % 50 == 0:
+            report("writing", 0.9 * k / len(ids))
+    write_scene(dst, cloud, records)
+    report("writing", 1.0)
+    return ImportReport(len(train_ids), len(query_ids), len(cloud),
+                        (reg.fx, reg.fy, reg.cx, reg.cy), time.perf_counter() - t0,
+                        (float(reg.tx), float(reg.ty), 0.0), measured)
+
+
+__all__ = ["ColorRegistration", "DEFAULT_REGISTRATION", "ImportReport", "VoxelAccumulator",
+           "frame_points", "import_7scenes", "list_frames", "measure_color_registration",
+           "parse_slice", "read_frame", "read_pose"]

@@ -1,0 +1,125 @@
+"""Query: localize one image in a loaded map (paper, Sec. 3.4).
+
+SIFT on the query; the Descriptor-Matcher over every (2D, 3D) pair (paper preset: coarse
+tree over the whole product, forest on survivors) or over a shortlist (fast preset);
+matches with forest probability > 0.5 that are two-way best; then robust pose
+(MLESAC + P3P and refinement by default).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from core.config import merge_config
+from core.errors import InvalidInputError
+from core.features2d import extract_2d
+from core.geometry import Camera, Pose
+from core.mapio import Map
+from core.matcher import two_way_best
+from core.pose import estimate_pose, pose_confidence
+
+
+@dataclass(frozen=True)
+class LocalizationResult:
+    """Outcome of one query. ``cam_from_world`` is None when ``success`` is False, and
+    ``reason`` says why. Counts: SIFT keypoints, pairs the forest scored, matches kept
+    (p > 0.5, two-way best), pose inliers. ``timings_ms`` per stage."""
+
+    success: bool
+    cam_from_world: Pose | None
+    num_keypoints: int
+    num_scored_pairs: int
+    num_matches: int
+    num_inliers: int
+    confidence: float
+    reason: str | None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    inlier_points2d: np.ndarray | None = None  # (I, 2) pixels
+    inlier_points3d: np.ndarray | None = None  # (I, 3) metres
+
+    def to_dict(self) -> dict[str, Any]:
+        pose = None
+        if self.cam_from_world is not None:
+            p = self.cam_from_world
+            pose = {"quaternion_wxyz": p.quat_wxyz.tolist(), "rotation": p.R.tolist(),
+                    "translation": p.t.tolist(), "camera_center": p.center.tolist()}
+        return {
+            "success": self.success, "cam_from_world": pose, "num_keypoints": self.num_keypoints,
+            "num_scored_pairs": self.num_scored_pairs, "num_matches": self.num_matches,
+            "num_inliers": self.num_inliers, "confidence": self.confidence,
+            "reason": self.reason, "timings_ms": self.timings_ms,
+        }
+
+
+def _scaled(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
+    h, w = image.shape[:2]
+    s = max_side / max(h, w) if max_side and max(h, w) > max_side else 1.0
+    if s == 1.0:
+        return image, camera
+    img = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    # pixel centres at integers: x' = (x + 0.5) * s - 0.5
+    cam = Camera(camera.fx * s, camera.fy * s, (camera.cx + 0.5) * s - 0.5,
+                 (camera.cy + 0.5) * s - 0.5, img.shape[1], img.shape[0])
+    return img, cam
+
+
+def localize_image(m: Map, image: np.ndarray, camera: Camera,
+                   overrides: Mapping[str, Any] | None = None) -> LocalizationResult:
+    """Localize a (H, W, 3) BGR uint8 image whose pinhole intrinsics are ``camera``."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise InvalidInputError("image must be a (H, W[, 3]) uint8 array")
+    if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
+        raise InvalidInputError(
+            f"camera size {camera.width}x{camera.height} differs from the image "
+            f"{image.shape[1]}x{image.shape[0]}")
+    cfg = merge_config(m.config, overrides, "config")
+    lcfg = cfg["localize"]
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        now = time.perf_counter()
+        t[name] = (now - t0) * 1e3
+        t0 = now
+
+    image, camera = _scaled(image, camera, int(lcfg["max_image_side"]))
+    f2d = extract_2d(image, cfg["features2d"])
+    lap("features2d")
+    n_kp = len(f2d)
+    if n_kp < 4:
+        return LocalizationResult(False, None, n_kp, 0, 0, 0, 0.0,
+                                  "too few image keypoints (textureless or tiny image)", t)
+    if cfg["candidates"]["enabled"] and m.candidates is not None:
+        c2, c3 = m.candidates.search(f2d.descriptors)
+        lap("candidates")
+        i2, i3, p, n_scored = m.matcher.match_candidates(
+            f2d.descriptors, m.descriptors, c2, c3, bool(lcfg["coarse_on_candidates"]))
+    else:
+        i2, i3, p, n_scored = m.matcher.match_all(f2d.descriptors, m.descriptors)
+    keep = p > float(lcfg["min_probability"])
+    i2, i3, p = i2[keep], i3[keep], p[keep]
+    if lcfg["two_way"]:
+        best = two_way_best(i2, i3, p)
+        i2, i3, p = i2[best], i3[best], p[best]
+    lap("matcher")
+    n_match = len(i2)
+    if n_match < 4:
+        return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
+                                  f"too few 2D-3D matches ({n_match})", t)
+    pts2d, pts3d = f2d.keypoints[i2], m.xyz[i3]
+    est = estimate_pose(pts2d, pts3d, camera, cfg["pose"])
+    lap("pose")
+    if est is None:
+        return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
+                                  "no pose consistent with enough matches", t)
+    t["total"] = sum(t.values())
+    return LocalizationResult(
+        True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
+        pose_confidence(est, n_match), None, t, pts2d[est.inliers], pts3d[est.inliers])

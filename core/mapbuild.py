@@ -1,0 +1,164 @@
+"""Map building: scene directory -> stored map (features3d, training set, matcher, index).
+
+Stage outputs are kept in a work directory (default: a hidden sibling of the output,
+``.NAME.work``) keyed by a hash of the options that produce them, so an interrupted build
+resumes where it stopped and a changed option recomputes only the stages it affects.
+The map itself is written atomically (core.mapio.save_map).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.candidates import CandidateIndex
+from core.errors import SceneFormatError
+from core.features2d import extract_2d
+from core.features3d import extract_3d
+from core.mapio import check_map_id, save_map
+from core.matcher import train_matcher
+from core.presets import build_config
+from core.scenes import load_image, read_scene
+from core.trainingset import TrainingSet, pairs_for_image, sample_negatives
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class BuildReport:
+    map_dir: Path
+    version: str
+    n_points: int
+    n_keypoints3d: int
+    n_train_images: int
+    n_positives: int
+    n_negatives: int
+    seconds: float
+    stage_seconds: dict[str, float]
+
+
+def _hash(*parts: object) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _cached(path: Path, key: str) -> dict[str, np.ndarray] | None:
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["_key"]) != key:
+                return None
+            return {k: z[k] for k in z.files if k != "_key"}
+    except (OSError, ValueError, KeyError):
+        return None  # a torn or foreign file: recompute
+
+
+def _store(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, _key=np.array(key), **arrays)
+    tmp.replace(path)
+
+
+def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
+              overrides: Mapping[str, Any] | None = None, work_dir: str | Path | None = None,
+              progress: Progress | None = None) -> BuildReport:
+    """Build a map from the scene's ``train`` split into ``out_dir`` (replaced atomically)."""
+    say = progress or (lambda stage, frac: None)
+    out_dir = Path(out_dir)
+    check_map_id(out_dir.name)
+    cfg = build_config(preset, overrides)
+    scene = read_scene(scene_dir)
+    train = scene.split("train")
+    if not train:
+        raise SceneFormatError("the scene has no images in the 'train' split")
+    work = Path(work_dir) if work_dir else out_dir.parent / f".{out_dir.name}.work"
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "pairs").mkdir(exist_ok=True)
+    times: dict[str, float] = {}
+    t_all = time.perf_counter()
+    cloud_stat = scene.cloud_path.stat()
+    cloud_key = (str(scene.cloud_path.resolve()), cloud_stat.st_size, cloud_stat.st_mtime_ns)
+
+    # 1. 3D keypoints + RIFT
+    t0 = time.perf_counter()
+    say("loading cloud", 0.0)
+    cloud = scene.load_cloud()
+    n_points = len(cloud)
+    k3 = _hash(cloud_key, cfg["features3d"])
+    f3 = _cached(work / "features3d.npz", k3)
+    if f3 is None:
+        kp = extract_3d(cloud.xyz, cloud.rgb, cfg["features3d"],
+                        progress=lambda s, f: say(f"features3d: {s}", 0.05 + 0.25 * f))
+        f3 = {"xyz": kp.xyz, "descriptors": kp.descriptors}
+        _store(work / "features3d.npz", k3, f3)
+    kp_xyz, desc3d = f3["xyz"], f3["descriptors"].astype(np.float32)
+    if len(kp_xyz) < 10:
+        raise SceneFormatError(f"only {len(kp_xyz)} 3D keypoints found: cloud too small or "
+                               "textureless for this preset")
+    times["features3d"] = time.perf_counter() - t0
+
+    # 2. per training image: SIFT, back ray tracing, DBF, one-to-one pairing
+    t0 = time.perf_counter()
+    kp_pairs = _hash(k3, cfg["features2d"], cfg["trainingset"])
+    descs, kp3s, imgs = [], [], []
+    for i, im in enumerate(train):
+        say("training pairs", 0.3 + 0.4 * i / len(train))
+        path = work / "pairs" / f"{i:06d}.npz"
+        key = _hash(kp_pairs, im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
+                    im.cam_from_world.t.tolist())
+        got = _cached(path, key)
+        if got is None:
+            f2d = extract_2d(load_image(im.path), cfg["features2d"])
+            pr = pairs_for_image(im.camera, im.cam_from_world, cloud.xyz, kp_xyz,
+                                 f2d.keypoints, cfg["trainingset"])
+            got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
+            _store(path, key, got)
+        descs.append(got["desc2d"])
+        kp3s.append(got["kp3d"])
+        imgs.append(np.full(len(got["kp3d"]), i, np.int64))
+    pos_desc2d = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
+    pos_kp3d = np.concatenate(kp3s).astype(np.int64)
+    pos_image = np.concatenate(imgs)
+    if len(pos_kp3d) < 20:
+        raise SceneFormatError(f"only {len(pos_kp3d)} matching 2D-3D pairs in the training "
+                               "images: check the poses and intrinsics in cameras.json")
+    neg_pos, neg_kp3d = sample_negatives(pos_kp3d, pos_desc2d, kp_xyz, desc3d, cfg["trainingset"])
+    ts = TrainingSet(pos_desc2d, pos_kp3d, pos_image, neg_pos, neg_kp3d)
+    times["trainingset"] = time.perf_counter() - t0
+    del cloud
+
+    # 3. Descriptor-Matcher
+    t0 = time.perf_counter()
+    X, y = ts.pairs(desc3d)
+    matcher = train_matcher(X, y, pos_desc2d.shape[1], cfg["matcher"],
+                            progress=lambda s, f: say(s, 0.7 + 0.25 * f))
+    del X, y
+    times["matcher"] = time.perf_counter() - t0
+
+    # 4. candidate index (fast preset)
+    t0 = time.perf_counter()
+    cand = None
+    if cfg["candidates"]["enabled"]:
+        say("candidate index", 0.96)
+        cand = CandidateIndex.build(pos_desc2d, pos_kp3d, cfg["candidates"])
+    times["candidates"] = time.perf_counter() - t0
+
+    say("writing map", 0.98)
+    meta = {
+        "preset": preset, "config": cfg, "created_at": time.time(),
+        "scene": {"path": str(Path(scene_dir).resolve()), "n_train_images": len(train),
+                  "n_points": n_points},
+        "stats": {"n_keypoints3d": int(len(kp_xyz)), "n_positives": int(len(pos_kp3d)),
+                  "n_negatives": int(len(neg_pos)), "stage_seconds": times},
+    }
+    version = save_map(out_dir, meta, kp_xyz, desc3d, matcher, cand)
+    say("done", 1.0)
+    return BuildReport(out_dir, version, n_points, int(len(kp_xyz)), len(train),
+                       int(len(pos_kp3d)), int(len(neg_pos)), time.perf_counter() - t_all, times)

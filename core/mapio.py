@@ -1,0 +1,199 @@
+"""Stored maps: a directory holding map.json (format version, config, stats, SHA-256 of every
+array file) and .npz arrays loaded with ``allow_pickle=False``.
+
+    MAP_DIR/map.json            metadata + checksums
+    MAP_DIR/keypoints3d.npz     xyz (N3, 3) float64 metres, descriptors (N3, D) float32
+    MAP_DIR/matcher.npz         the Descriptor-Matcher's trees (core.trees)
+    MAP_DIR/candidates.npz      the fast preset's shortlist index (optional)
+
+Writing is atomic: the map is assembled in a hidden sibling directory and renamed into place;
+an existing map is replaced only once the new one is complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import tempfile
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.candidates import CandidateIndex
+from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
+from core.matcher import DescriptorMatcher
+
+FORMAT = "scanloc-map"
+FORMAT_VERSION = 1
+MAP_ID_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+
+
+def check_map_id(map_id: str) -> str:
+    """Map ids are lower-case slugs: no separators, no '..', at most 64 characters."""
+    if not isinstance(map_id, str) or not MAP_ID_RE.match(map_id):
+        raise InvalidInputError(
+            "map id must match [a-z0-9][a-z0-9_-]{0,63} (lower-case letters, digits, - and _)")
+    return map_id
+
+
+@dataclass(frozen=True)
+class Map:
+    """A loaded map. ``xyz`` (N3, 3) metres and ``descriptors`` (N3, D) of the 3D keypoints."""
+
+    map_id: str
+    version: str
+    meta: dict[str, Any]
+    xyz: np.ndarray
+    descriptors: np.ndarray
+    matcher: DescriptorMatcher
+    candidates: CandidateIndex | None
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return dict(self.meta["config"])
+
+    @property
+    def n_keypoints(self) -> int:
+        return int(len(self.xyz))
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def save_map(out_dir: Path, meta: dict[str, Any], xyz: np.ndarray, descriptors: np.ndarray,
+             matcher: DescriptorMatcher, candidates: CandidateIndex | None) -> str:
+    """Write a complete map atomically to ``out_dir``; returns its version string."""
+    out_dir = Path(out_dir)
+    check_map_id(out_dir.name)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    files = {
+        "keypoints3d.npz": _npz_bytes({"xyz": np.asarray(xyz, np.float64),
+                                       "descriptors": np.asarray(descriptors, np.float32)}),
+        "matcher.npz": _npz_bytes(matcher.arrays()),
+    }
+    if candidates is not None:
+        files["candidates.npz"] = _npz_bytes(candidates.arrays())
+    version = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
+    doc = dict(meta)
+    doc.update({"format": FORMAT, "format_version": FORMAT_VERSION, "map_id": out_dir.name,
+                "version": version, "matcher_report": matcher.report,
+                "files": {k: _sha256(v) for k, v in files.items()}})
+    stage = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.staging-"))
+    try:
+        for name, data in files.items():
+            (stage / name).write_bytes(data)
+        (stage / "map.json").write_text(json.dumps(doc, indent=1, default=_json_default))
+        _fsync_dir(stage)
+        replace_dir(stage, out_dir)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+    return version
+
+
+def replace_dir(new: Path, dst: Path) -> None:
+    """Put directory ``new`` at ``dst``; an old ``dst`` is removed only after the swap."""
+    old = None
+    if dst.exists():
+        old = dst.with_name(f".{dst.name}.old-{uuid.uuid4().hex[:6]}")
+        os.replace(dst, old)
+    try:
+        os.replace(new, dst)
+    except BaseException:
+        if old is not None:
+            os.replace(old, dst)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _fsync_dir(path: Path) -> None:
+    for p in path.iterdir():
+        with open(p, "rb") as f:
+            os.fsync(f.fileno())
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def read_meta(map_dir: Path) -> dict[str, Any]:
+    """map.json of a map directory, validated for format and version."""
+    path = Path(map_dir) / "map.json"
+    if not path.is_file():
+        raise MapNotFoundError(f"no map at {map_dir} (map.json missing)")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise MapFormatError(f"map.json of {map_dir} is not valid JSON: {e}") from e
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise MapFormatError(f"{map_dir} is not a scanloc map")
+    if doc.get("format_version") != FORMAT_VERSION:
+        raise MapFormatError(
+            f"map {map_dir} has format version {doc.get('format_version')}, "
+            f"this scanloc reads version {FORMAT_VERSION}; rebuild the map")
+    return doc
+
+
+def _load_npz(map_dir: Path, name: str, sha: str) -> dict[str, np.ndarray]:
+    path = map_dir / name
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise MapFormatError(f"map file {name} is missing: {e}") from e
+    if _sha256(data) != sha:
+        raise MapFormatError(f"map file {name} fails its checksum (corrupt or modified)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (ValueError, OSError) as e:
+        raise MapFormatError(f"map file {name} is unreadable: {e}") from e
+
+
+def load_map(map_dir: str | os.PathLike[str]) -> Map:
+    """Load and validate a map (format version, checksums, array shapes)."""
+    map_dir = Path(map_dir)
+    doc = read_meta(map_dir)
+    files = doc.get("files") or {}
+    for required in ("keypoints3d.npz", "matcher.npz"):
+        if required not in files:
+            raise MapFormatError(f"map.json lists no {required}")
+    kp = _load_npz(map_dir, "keypoints3d.npz", files["keypoints3d.npz"])
+    xyz, desc = kp.get("xyz"), kp.get("descriptors")
+    if xyz is None or desc is None or xyz.ndim != 2 or xyz.shape[1] != 3 \
+            or desc.ndim != 2 or len(desc) != len(xyz):
+        raise MapFormatError("keypoints3d.npz has the wrong arrays or shapes")
+    matcher = DescriptorMatcher.from_arrays(
+        _load_npz(map_dir, "matcher.npz", files["matcher.npz"]), doc.get("matcher_report", {}))
+    if matcher.dim3d != desc.shape[1]:
+        raise MapFormatError("matcher and 3D descriptors disagree on the descriptor width")
+    candidates = None
+    if "candidates.npz" in files:
+        candidates = CandidateIndex.from_arrays(
+            _load_npz(map_dir, "candidates.npz", files["candidates.npz"]),
+            doc["config"].get("candidates", {}))
+        if candidates.kp3d.max() >= len(xyz):
+            raise MapFormatError("candidate index names 3D keypoints the map does not have")
+    return Map(str(doc.get("map_id", map_dir.name)), str(doc["version"]), doc,
+               xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates)

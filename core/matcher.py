@@ -1,0 +1,200 @@
+"""The Descriptor-Matcher (paper, Sec. 3.3): a binary classifier of concatenated
+(2D descriptor, 3D descriptor) rows. Coarse stage: one classification tree; fine stage: a
+random forest; both Gini. Hyper-parameters (class weight = classification cost, maximum
+splits = max leaf nodes - 1, number of trees) are chosen by grid search on an 8:2 split:
+the coarse tree by F2 (it is a recall-oriented filter), the forest by F0.5 (tuned for
+precision, as the paper's fine matcher). The final fit uses all data.
+
+Stored as plain arrays (core.trees.TreeEnsemble, .npz loaded with allow_pickle=False):
+loading a map never unpickles code, unlike joblib/pickle of the sklearn objects.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from core.config import merge_config
+from core.errors import InvalidInputError
+from core.trees import TreeEnsemble
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "val_fraction": 0.2,           # the paper's 8:2 split for the grid search
+    "grid_max_samples": 120_000,   # rows used for the grid search (subsampled, stratified)
+    "fit_max_samples": 600_000,    # rows used for the final fit on all data (cap for memory)
+    "coarse": {
+        "max_splits": [255, 1023, 4095],      # grid: max splits (leaves - 1)
+        "positive_weight": [1.0, 4.0, 16.0],  # grid: cost of missing a positive
+    },
+    "fine": {
+        "n_trees": [50, 100],
+        "max_splits": [4095, 16383],
+        "positive_weight": [0.5, 1.0],
+        "max_features": "sqrt",
+        "min_samples_leaf": 1,
+    },
+    "n_jobs": -1,
+    "seed": 0,
+}
+
+
+@dataclass(frozen=True)
+class DescriptorMatcher:
+    """Two-stage matcher over rows [desc2d (dim2d), desc3d (dim3d)]."""
+
+    coarse: TreeEnsemble
+    fine: TreeEnsemble
+    dim2d: int
+    dim3d: int
+    report: dict[str, Any]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = self.coarse.arrays("coarse") | self.fine.arrays("fine")
+        out["dims"] = np.array([self.dim2d, self.dim3d], np.int64)
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray], report: dict[str, Any]) -> DescriptorMatcher:
+        coarse, fine = TreeEnsemble.from_arrays(a, "coarse"), TreeEnsemble.from_arrays(a, "fine")
+        d2, d3 = (int(v) for v in a["dims"])
+        return cls(coarse, fine, d2, d3, report)
+
+    def match_all(self, desc2d: np.ndarray, desc3d: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Paper mode: coarse tree over the full N2 x N3 product, forest on survivors.
+
+        Returns (i2, i3, p) of pairs with forest probability > 0.5, and the number of
+        pairs that passed the coarse stage."""
+        i2, i3 = self.coarse.product_positive(desc2d, desc3d)
+        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3)
+        keep = p > 0.5
+        return i2[keep], i3[keep], p[keep], int(len(i2))
+
+    def match_candidates(self, desc2d: np.ndarray, desc3d: np.ndarray, i2: np.ndarray,
+                         i3: np.ndarray, use_coarse: bool = True
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+        """Both stages on given candidate pairs only (the fast preset's shortlist)."""
+        if use_coarse and len(i2):
+            c = self.coarse.predict_pairs(desc2d, desc3d, i2, i3) > 0.5
+            i2, i3 = i2[c], i3[c]
+        n_coarse = int(len(i2))
+        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3)
+        keep = p > 0.5
+        return i2[keep], i3[keep], p[keep], n_coarse
+
+
+def two_way_best(i2: np.ndarray, i3: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Indices of pairs that are the most confident for both their 2D and their 3D point
+    (paper, Sec. 3.4); ties are broken by pair order."""
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((np.arange(len(p)), -p))
+    _, first2 = np.unique(i2[order], return_index=True)
+    best2 = np.zeros(len(p), bool)
+    best2[order[first2]] = True
+    _, first3 = np.unique(i3[order], return_index=True)
+    best3 = np.zeros(len(p), bool)
+    best3[order[first3]] = True
+    return np.flatnonzero(best2 & best3)
+
+
+def _fbeta(y: np.ndarray, pred: np.ndarray, beta: float) -> tuple[float, float, float]:
+    tp = float(np.sum(pred & (y == 1)))
+    prec = tp / max(float(pred.sum()), 1.0)
+    rec = tp / max(float((y == 1).sum()), 1.0)
+    b2 = beta * beta
+    f = (1 + b2) * prec * rec / max(b2 * prec + rec, 1e-12)
+    return f, prec, rec
+
+
+def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    if n <= cap:
+        return np.arange(n)
+    idx = []
+    for c in (0, 1):
+        ci = np.flatnonzero(y == c)
+        idx.append(rng.choice(ci, size=max(1, int(cap * len(ci) / n)), replace=False))
+    return np.sort(np.concatenate(idx))
+
+
+def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
+                  config: Mapping[str, Any] | None = None,
+                  progress: Callable[[str, float], None] | None = None) -> DescriptorMatcher:
+    """Grid search on an 8:2 split, then final fit of both stages on all data.
+
+    X: (M, dim2d + dim3d) float32 rows; y: (M,) labels in {0, 1}."""
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.tree import DecisionTreeClassifier
+
+    cfg = merge_config(DEFAULT_CONFIG, config, "matcher")
+    X = np.asarray(X, np.float32)
+    y = np.asarray(y).astype(np.int8)
+    if X.ndim != 2 or len(X) != len(y) or not 0 < dim2d < X.shape[1]:
+        raise InvalidInputError("X must be (M, dim2d + dim3d) with one label per row")
+    if y.min() == y.max():
+        raise InvalidInputError("training pairs need both positives and negatives")
+    rng = np.random.default_rng(int(cfg["seed"]))
+    say = progress or (lambda stage, frac: None)
+    t0 = time.perf_counter()
+
+    g = _subsample(len(X), int(cfg["grid_max_samples"]), y, rng)
+    perm = rng.permutation(g)
+    n_val = max(1, int(len(perm) * float(cfg["val_fraction"])))
+    va, tr = perm[:n_val], perm[n_val:]
+    seed, n_jobs = int(cfg["seed"]), int(cfg["n_jobs"])
+
+    def tree(splits: int, w: float) -> DecisionTreeClassifier:
+        return DecisionTreeClassifier(criterion="gini", max_leaf_nodes=int(splits) + 1,
+                                      class_weight={0: 1.0, 1: float(w)}, random_state=seed)
+
+    def forest(nt: int, splits: int, w: float) -> RandomForestClassifier:
+        fc = cfg["fine"]
+        return RandomForestClassifier(
+            n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
+            class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
+            min_samples_leaf=int(fc["min_samples_leaf"]), n_jobs=n_jobs, random_state=seed)
+
+    grid_c = list(itertools.product(cfg["coarse"]["max_splits"], cfg["coarse"]["positive_weight"]))
+    grid_f = list(itertools.product(cfg["fine"]["n_trees"], cfg["fine"]["max_splits"],
+                                    cfg["fine"]["positive_weight"]))
+    total = len(grid_c) + len(grid_f) + 2
+    step = 0
+    results_c = []
+    for splits, w in grid_c:
+        say("matcher: coarse grid", step / total)
+        m = tree(splits, w).fit(X[tr], y[tr])
+        f, pr, rc = _fbeta(y[va], m.predict(X[va]) == 1, 2.0)
+        results_c.append({"max_splits": splits, "positive_weight": w, "f2": f,
+                          "precision": pr, "recall": rc})
+        step += 1
+    best_c = max(results_c, key=lambda r: r["f2"])
+    results_f = []
+    for nt, splits, w in grid_f:
+        say("matcher: fine grid", step / total)
+        m = forest(nt, splits, w).fit(X[tr], y[tr])
+        f, pr, rc = _fbeta(y[va], m.predict_proba(X[va])[:, 1] > 0.5, 0.5)
+        results_f.append({"n_trees": nt, "max_splits": splits, "positive_weight": w,
+                          "f05": f, "precision": pr, "recall": rc})
+        step += 1
+    best_f = max(results_f, key=lambda r: r["f05"])
+
+    fit = _subsample(len(X), int(cfg["fit_max_samples"]), y, rng)
+    say("matcher: final coarse fit", step / total)
+    coarse = tree(best_c["max_splits"], best_c["positive_weight"]).fit(X[fit], y[fit])
+    say("matcher: final fine fit", (step + 1) / total)
+    fine = forest(best_f["n_trees"], best_f["max_splits"], best_f["positive_weight"]
+                  ).fit(X[fit], y[fit])
+    report = {
+        "n_rows": int(len(X)), "n_positive": int(y.sum()), "n_fit_rows": int(len(fit)),
+        "grid_rows": int(len(g)), "coarse_grid": results_c, "fine_grid": results_f,
+        "coarse": best_c, "fine": best_f, "train_seconds": time.perf_counter() - t0,
+    }
+    say("matcher: done", 1.0)
+    return DescriptorMatcher(TreeEnsemble.from_sklearn([coarse], X.shape[1]),
+                             TreeEnsemble.from_sklearn(fine.estimators_, X.shape[1]),
+                             dim2d, X.shape[1] - dim2d, report)

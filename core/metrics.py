@@ -1,0 +1,81 @@
+"""Pose errors and the paper-style summary.
+
+Rotation error (degrees) = arccos((trace(R_gt R_est^T) - 1) / 2) * 180 / pi, after projecting
+both rotations to SO(3) (the paper prints pi/180: a typo). Position error = distance between
+camera centres in metres. Unlocalized queries count as infinite error.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from core.geometry import Pose, project_to_so3
+
+THRESHOLDS = (("within_5cm_5deg", 0.05, 5.0), ("within_10cm_5deg", 0.10, 5.0),
+              ("within_25cm_2deg", 0.25, 2.0))
+
+
+def rotation_error_deg(R_gt: np.ndarray, R_est: np.ndarray) -> float:
+    """Angle of R_gt R_est^T in degrees, both projected to SO(3) first."""
+    Rg, Re = project_to_so3(R_gt), project_to_so3(R_est)
+    c = (np.trace(Rg @ Re.T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def position_error_m(gt: Pose, est: Pose) -> float:
+    """Distance between the camera centres (metres); uses the SO(3)-projected rotations."""
+    return float(np.linalg.norm(gt.orthonormalized().center - est.orthonormalized().center))
+
+
+def pose_errors(gt: Pose, est: Pose | None) -> tuple[float, float]:
+    """(position_m, rotation_deg); (inf, inf) for an unlocalized query."""
+    if est is None:
+        return math.inf, math.inf
+    return position_error_m(gt, est), rotation_error_deg(gt.R, est.R)
+
+
+def _pct(values: np.ndarray, q: float) -> float:
+    # 'inverted_cdf' keeps a percentile equal to an observed error (inf when unlocalized).
+    return float(np.percentile(values, q, method="inverted_cdf")) if len(values) else math.nan
+
+
+def summarize(pos: Sequence[float], rot: Sequence[float], latencies_ms: Sequence[float],
+              localized: Sequence[bool]) -> dict[str, Any]:
+    """Paper-style summary: medians, P25/P50/P75/P90, fractions within thresholds."""
+    p, r = np.asarray(pos, float), np.asarray(rot, float)
+    lat = np.asarray(latencies_ms, float)
+    out: dict[str, Any] = {
+        "queries": int(len(p)),
+        "localized_fraction": float(np.mean(localized)) if len(p) else 0.0,
+        "median_position_m": _pct(p, 50), "median_rotation_deg": _pct(r, 50),
+        "position_m": {f"p{q}": _pct(p, q) for q in (25, 50, 75, 90)},
+        "rotation_deg": {f"p{q}": _pct(r, q) for q in (25, 50, 75, 90)},
+    }
+    for name, dp, dr in THRESHOLDS:
+        out[name] = float(np.mean((p <= dp) & (r <= dr))) if len(p) else 0.0
+    out["latency_ms_p50"] = float(np.percentile(lat, 50)) if len(lat) else math.nan
+    out["latency_ms_p95"] = float(np.percentile(lat, 95)) if len(lat) else math.nan
+    return out
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The paper's table layout (median and percentiles), plus threshold fractions."""
+    def fm(v: float, unit: str) -> str:
+        return "inf" if not math.isfinite(v) else (f"{v:.4f} m" if unit == "m" else f"{v:.4f} deg")
+
+    lines = ["error            median       P25          P50          P75          P90"]
+    for key, unit, label in (("position_m", "m", "position"), ("rotation_deg", "d", "rotation")):
+        d = summary[key]
+        row = [fm(summary[f"median_{key}"], unit)] + [fm(d[f"p{q}"], unit) for q in (25, 50, 75, 90)]
+        lines.append(f"{label:<16} " + " ".join(f"{c:<12}" for c in row))
+    lines.append(
+        f"queries {summary['queries']}, localized {summary['localized_fraction']:.1%}, "
+        f"(5cm,5deg) {summary['within_5cm_5deg']:.1%}, (10cm,5deg) {summary['within_10cm_5deg']:.1%}, "
+        f"(25cm,2deg) {summary['within_25cm_2deg']:.1%}, latency p50 {summary['latency_ms_p50']:.0f} ms "
+        f"p95 {summary['latency_ms_p95']:.0f} ms"
+    )
+    return "\n".join(lines)

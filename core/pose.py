@@ -1,0 +1,391 @@
+"""Robust absolute camera pose from 2D-3D matches (the paper's "MLESAC + P3P" stage).
+
+Inputs are pixel observations ``points2d`` (N, 2) of world points ``points3d`` (N, 3, metres)
+seen by a pinhole ``Camera`` (no distortion). The result is ``cam_from_world`` (see
+``core.geometry``) plus the inlier mask. Methods (explicit registry ``METHODS``):
+
+* ``"mlesac"`` (paper): MLESAC (Torr & Zisserman 2000) with P3P minimal solvers
+  (``poselib.p3p`` on unit bearing vectors). Every P3P solution (up to 4 per sample) is
+  scored by the negative log-likelihood of a mixture model of the 2D reprojection error:
+  inliers isotropic Gaussian with std ``sigma``, outliers uniform over the image area
+  ``v = width * height``, mixing weight ``gamma`` estimated per hypothesis by EM.
+  ``sigma = threshold_px / sqrt(chi2_2(0.95))`` = ``threshold_px / 2.448``: a true inlier's
+  error falls within the threshold with probability 0.95 (2-dof chi-square). Points behind
+  the camera count as outliers. Termination is adaptive: stop after
+  ``log(1 - confidence) / log(1 - w^3)`` samples, ``w`` = inlier ratio of the best model.
+* ``"poselib"``: PoseLib 2.0.5 LO-RANSAC (``estimate_absolute_pose``) with bundle adjustment.
+* ``"magsac"``: OpenCV USAC with MAGSAC++ scoring (``cv2.solvePnPRansac`` with ``UsacParams``).
+
+All methods then share the same post-processing. With ``refine="lm"`` the pose is refined by
+robust Levenberg-Marquardt (Huber loss on the per-point reprojection error norm, scale
+``sigma``) over the inliers, the inliers are re-selected with the threshold, and this is repeated
+(up to 3 rounds). This replaces the paper's R1PPnP refinement. Inliers are finally the points
+in front of the camera with reprojection error < ``threshold_px``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import poselib
+
+from core.config import merge_config
+from core.errors import InvalidInputError
+from core.geometry import Camera, Pose, check_array
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "method": "mlesac",  # "mlesac" (paper: MLESAC + P3P) | "poselib" (LO-RANSAC) | "magsac"
+    "threshold_px": 8.0,  # inlier threshold on reprojection error, px; MLESAC sigma = thr/2.448
+    "max_iterations": 10000,  # cap on minimal samples drawn
+    "min_iterations": 100,  # minimal samples drawn at least (before adaptive stop)
+    "confidence": 0.9999,  # probability of drawing one all-inlier sample (adaptive stop)
+    "refine": "lm",  # "lm": robust LM on inliers + inlier re-selection, repeated | "none"
+    "min_inliers": 12,  # fewer inliers => no pose (None)
+    "seed": 0,  # RNG seed for the sampler (all methods)
+}
+
+CHI2_2DOF_95 = 5.991464547107979  # 95% quantile of chi-square with 2 dof
+EM_ITERATIONS = 5  # EM steps for the MLESAC mixing weight, per hypothesis
+REFINE_ROUNDS = 3  # LM + inlier re-selection rounds
+_SPARSE_CUTOFF = 80.0  # e^2 / sigma^2 beyond which a point's inlier density is taken as 0
+_MIN_DEPTH = 1e-6  # metres; smaller camera depth = behind the camera
+_BATCH_ELEMENTS = 1_500_000  # max (hypotheses x points) scored in one vectorised batch
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Result of ``estimate_pose``.
+
+    ``score`` is the MLESAC negative log-likelihood (nats, lower is better) of the returned pose
+    over all N matches, computed the same way for every method so that scores are comparable.
+    ``iterations`` is the number of minimal samples drawn (0 when the backend does not report
+    it, i.e. ``"magsac"``).
+    """
+
+    cam_from_world: Pose
+    inliers: np.ndarray  # (N,) bool
+    num_inliers: int
+    reprojection_rmse_px: float  # RMS reprojection error over inliers, pixels
+    iterations: int
+    score: float
+
+
+def sigma_from_threshold(threshold_px: float) -> float:
+    """MLESAC inlier noise std (px) such that P(inlier error < threshold) = 0.95."""
+    return float(threshold_px) / math.sqrt(CHI2_2DOF_95)
+
+
+def mlesac_negative_log_likelihood(sq_errors: np.ndarray, valid: np.ndarray, sigma: float,
+                                   area: float, em_iterations: int = EM_ITERATIONS
+                                   ) -> tuple[np.ndarray, np.ndarray]:
+    """MLESAC mixture negative log-likelihood, vectorised over hypotheses.
+
+    ``sq_errors`` (..., N) squared 2D reprojection errors (px^2) of one or more hypotheses;
+    ``valid`` (..., N) bool, False for points behind the camera (pure outliers); ``sigma`` (px)
+    inlier std; ``area`` (px^2) outlier support. Likelihood per point:
+    ``gamma * exp(-e^2 / (2 sigma^2)) / (2 pi sigma^2) + (1 - gamma) / area``, with ``gamma``
+    found by ``em_iterations`` EM steps from 0.5. Returns (nll (...), gamma (...)).
+    """
+    e2 = np.asarray(sq_errors, dtype=np.float64)
+    shape, n = e2.shape[:-1], e2.shape[-1]
+    e2f = e2.reshape(-1, n)
+    m = len(e2f)
+    # Sparse evaluation: with L = p_in / p_out, log p_i = -log(area) + log(gamma L + 1 - gamma).
+    # Points with e^2 > 80 sigma^2 have L < exp(-40) * area / (2 pi sigma^2), i.e. are treated as
+    # exact outliers (L = 0); this keeps the cost ~ number of plausible inliers per hypothesis.
+    rows, cols = np.nonzero(np.broadcast_to(valid, e2.shape).reshape(-1, n)
+                            & (e2f < _SPARSE_CUTOFF * sigma**2))
+    lr = np.exp(-0.5 / sigma**2 * e2f[rows, cols]) * (area / (2.0 * np.pi * sigma**2))
+    gamma = np.full(m, 0.5)
+    for _ in range(em_iterations):
+        g = gamma[rows] * lr
+        gamma = np.bincount(rows, g / (g + 1.0 - gamma[rows]), minlength=m) / n
+    gamma = np.minimum(gamma, 1.0 - 1e-12)
+    count = np.bincount(rows, minlength=m)
+    loglik = (n - count) * np.log1p(-gamma) + np.bincount(
+        rows, np.log(gamma[rows] * lr + 1.0 - gamma[rows]), minlength=m)
+    nll = n * math.log(area) - loglik
+    return nll.reshape(shape), gamma.reshape(shape)
+
+
+def _sq_errors(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray, camera: Camera
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Hypotheses R (M, 3, 3), t (M, 3) -> squared px errors (M, N) and in-front mask (M, N)."""
+    P = camera.K @ np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4) = K [R | t]
+    Xh = np.ascontiguousarray(np.column_stack([X, np.ones(len(X))]).T)  # (4, N)
+    z = P[:, 2] @ Xh  # (M, N) camera depth (third row of K is [0, 0, 1])
+    valid = z > _MIN_DEPTH
+    zi = 1.0 / np.where(valid, z, 1.0)
+    du = (P[:, 0] @ Xh) * zi - uv[:, 0]
+    dv = (P[:, 1] @ Xh) * zi - uv[:, 1]
+    e2 = np.where(valid, du * du + dv * dv, np.inf)
+    return e2, valid
+
+
+def _sample_triplets(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
+    """(size, 3) uniformly random triplets of distinct indices in [0, n)."""
+    a = rng.integers(0, n, size)
+    b = rng.integers(0, n - 1, size)
+    b += b >= a
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c = rng.integers(0, n - 2, size)
+    c += c >= lo
+    c += c >= hi
+    return np.stack([a, b, c], axis=1)
+
+
+def _needed_samples(inlier_ratio: float, confidence: float) -> float:
+    """Samples for ``confidence`` of drawing one all-inlier triplet at ``inlier_ratio``."""
+    w3 = inlier_ratio**3
+    if w3 >= 1.0:
+        return 0.0
+    if w3 <= 0.0:
+        return math.inf
+    return math.log(1.0 - confidence) / math.log(1.0 - w3)
+
+
+def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
+            ) -> tuple[Pose, int] | None:
+    """MLESAC + P3P; returns (best hypothesis, minimal samples drawn) or None."""
+    n = len(uv)
+    thr2 = float(cfg["threshold_px"]) ** 2
+    sigma = sigma_from_threshold(cfg["threshold_px"])
+    area = float(camera.width * camera.height)
+    rays = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx,
+                            (uv[:, 1] - camera.cy) / camera.fy, np.ones(n)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rng = np.random.default_rng(cfg["seed"])
+    max_it, min_it = int(cfg["max_iterations"]), int(cfg["min_iterations"])
+    batch = max(1, min(64, _BATCH_ELEMENTS // (4 * n)))
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    needed, it = math.inf, 0
+    while it < max_it and (it < min_it or it < needed):
+        target = min(float(max_it), max(float(min_it), needed))  # no overshoot past the need
+        size = min(batch, max(1, math.ceil(target) - it))
+        Rs, ts = [], []
+        for idx in _sample_triplets(rng, n, size):
+            for sol in poselib.p3p(rays[idx], X[idx]):
+                Rs.append(sol.R)
+                ts.append(sol.t)
+        it += size
+        if not Rs:
+            continue
+        R, t = np.asarray(Rs), np.asarray(ts)
+        finite = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
+        R, t = R[finite], t[finite]
+        if len(R) == 0:
+            continue
+        e2, valid = _sq_errors(R, t, uv, X, camera)
+        nll, _ = mlesac_negative_log_likelihood(e2, valid, sigma, area)
+        k = int(np.argmin(nll))
+        if best is None or nll[k] < best[0]:
+            best = (float(nll[k]), R[k], t[k])
+            needed = _needed_samples(float(np.mean(e2[k] < thr2)), float(cfg["confidence"]))
+    if best is None:
+        return None
+    return Pose(best[1].copy(), best[2].copy()), it
+
+
+def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
+             ) -> tuple[Pose, int] | None:
+    """PoseLib LO-RANSAC (P3P samples, local optimisation, Cauchy bundle adjustment)."""
+    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
+           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+    ransac = {"max_reproj_error": float(cfg["threshold_px"]),
+              "max_iterations": int(cfg["max_iterations"]),
+              "min_iterations": min(int(cfg["min_iterations"]), int(cfg["max_iterations"])),
+              "success_prob": float(cfg["confidence"]), "seed": int(cfg["seed"])}
+    bundle = {"loss_type": "CAUCHY", "loss_scale": sigma_from_threshold(cfg["threshold_px"])}
+    pose, info = poselib.estimate_absolute_pose(uv, X, cam, ransac, bundle)
+    if int(info.get("num_inliers", 0)) == 0:
+        return None
+    return Pose(np.asarray(pose.R, dtype=np.float64), np.asarray(pose.t, dtype=np.float64)), int(
+        info.get("iterations", 0))
+
+
+def _magsac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
+            ) -> tuple[Pose, int] | None:
+    """OpenCV USAC with MAGSAC++ scoring and sigma-consensus local optimisation."""
+    params = cv2.UsacParams()
+    params.score = cv2.SCORE_METHOD_MAGSAC
+    params.loMethod = cv2.LOCAL_OPTIM_SIGMA
+    params.sampler = cv2.SAMPLING_UNIFORM
+    params.threshold = float(cfg["threshold_px"])
+    params.confidence = float(cfg["confidence"])
+    params.maxIterations = int(cfg["max_iterations"])
+    params.randomGeneratorState = int(cfg["seed"])
+    try:
+        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, camera.K, None, params=params)
+    except cv2.error:
+        return None
+    if not ok or inl is None or len(inl) == 0:
+        return None
+    R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))
+    return Pose(R, np.asarray(tvec, dtype=np.float64).reshape(3)), 0
+
+
+METHODS: dict[str, Callable[[np.ndarray, np.ndarray, Camera, Mapping[str, Any]],
+                            tuple[Pose, int] | None]] = {
+    "mlesac": _mlesac,
+    "poselib": _poselib,
+    "magsac": _magsac,
+}
+
+
+def _residuals(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray, camera: Camera
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals (N, 2) px, Jacobian (N, 2, 6) w.r.t. a left rotation update and t, in-front."""
+    RX = X @ R.T
+    Xc = RX + t
+    z = Xc[:, 2]
+    valid = z > _MIN_DEPTH
+    zi = 1.0 / np.where(valid, z, 1.0)
+    x, y = Xc[:, 0] * zi, Xc[:, 1] * zi
+    r = np.column_stack([camera.fx * x + camera.cx, camera.fy * y + camera.cy]) - uv
+    dp = np.zeros((len(X), 2, 3))  # d(u, v) / d(Xc)
+    dp[:, 0, 0], dp[:, 0, 2] = camera.fx * zi, -camera.fx * x * zi
+    dp[:, 1, 1], dp[:, 1, 2] = camera.fy * zi, -camera.fy * y * zi
+    skew = np.zeros((len(X), 3, 3))  # d(Xc) / d(omega) = -[R X]_x
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = RX[:, 2], -RX[:, 1], RX[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = -RX[:, 2], RX[:, 1], -RX[:, 0]
+    J = np.concatenate([dp @ skew, dp], axis=2)
+    return r, J, valid
+
+
+def _huber_cost(r: np.ndarray, valid: np.ndarray, scale: float) -> float:
+    e = np.linalg.norm(r, axis=1)
+    rho = np.where(e <= scale, 0.5 * e * e, scale * (e - 0.5 * scale))
+    return float(np.sum(np.where(valid, rho, 0.5 * scale * scale * 1e6)))
+
+
+def _refine_lm(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, scale: float,
+               max_iterations: int = 30) -> Pose:
+    """Robust LM (IRLS, Huber on the error norm with ``scale`` px) of ``pose`` on the matches."""
+    R, t, lam = pose.R.copy(), pose.t.copy(), 1e-3
+    r, J, valid = _residuals(R, t, uv, X, camera)
+    cost = _huber_cost(r, valid, scale)
+    for _ in range(max_iterations):
+        converged = False
+        e = np.linalg.norm(r, axis=1)
+        w = np.where(valid, np.minimum(1.0, scale / np.maximum(e, 1e-12)), 0.0)
+        H = np.einsum("n,nki,nkj->ij", w, J, J)
+        g = np.einsum("n,nki,nk->i", w, J, r)
+        while True:
+            try:
+                delta = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+            except np.linalg.LinAlgError:
+                return Pose(R, t)
+            dR, _ = cv2.Rodrigues(delta[:3])
+            R_new, t_new = dR @ R, t + delta[3:]  # Xc = exp(w) R X + t + dt
+            r_new, J_new, valid_new = _residuals(R_new, t_new, uv, X, camera)
+            cost_new = _huber_cost(r_new, valid_new, scale)
+            if cost_new <= cost:
+                R, t, r, J, valid = R_new, t_new, r_new, J_new, valid_new
+                converged = cost - cost_new <= 1e-10 * max(cost, 1e-12)
+                cost, lam = cost_new, max(lam / 10.0, 1e-10)
+                break
+            lam *= 10.0
+            if lam > 1e8:
+                return Pose(R, t)
+        if converged or np.linalg.norm(delta) < 1e-10:
+            break
+    return Pose(R, t).orthonormalized()
+
+
+def _check_config(cfg: Mapping[str, Any]) -> None:
+    if cfg["method"] not in METHODS:
+        raise InvalidInputError(f"pose.method must be one of {sorted(METHODS)}, "
+                                f"got {cfg['method']!r}")
+    if cfg["refine"] not in ("lm", "none"):
+        raise InvalidInputError(f"pose.refine must be 'lm' or 'none', got {cfg['refine']!r}")
+    thr = cfg["threshold_px"]
+    if not isinstance(thr, int | float) or not math.isfinite(thr) or thr <= 0:
+        raise InvalidInputError(f"pose.threshold_px must be a positive number, got {thr!r}")
+    conf = cfg["confidence"]
+    if not isinstance(conf, int | float) or not 0.0 < conf < 1.0:
+        raise InvalidInputError(f"pose.confidence must be in (0, 1), got {conf!r}")
+    for key, low in (("max_iterations", 1), ("min_iterations", 0), ("min_inliers", 1),
+                     ("seed", 0)):
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < low:
+            raise InvalidInputError(f"pose.{key} must be an integer >= {low}, got {v!r}")
+
+
+def _select(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Inlier mask (N,) (in front, error < thr px) and squared errors (N,) of one pose."""
+    e2, valid = _sq_errors(pose.R[None], pose.t[None], uv, X, camera)
+    return valid[0] & (e2[0] < thr * thr), e2[0]
+
+
+def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
+                  config: Mapping[str, Any] | None = None) -> PoseEstimate | None:
+    """Robust ``cam_from_world`` from matches ``points2d`` (N, 2) px <-> ``points3d`` (N, 3) m.
+
+    ``config`` overrides ``DEFAULT_CONFIG`` (unknown keys raise). Returns None when N < 4 or no
+    pose has at least ``min_inliers`` inliers. Raises ``InvalidInputError`` on bad shapes,
+    non-finite values or an invalid config.
+    """
+    uv = check_array("points2d", points2d, (None, 2))
+    X = check_array("points3d", points3d, (None, 3))
+    if len(uv) != len(X):
+        raise InvalidInputError(f"points2d and points3d differ in length: {len(uv)} vs {len(X)}")
+    if not isinstance(camera, Camera):
+        raise InvalidInputError(f"camera must be a core.geometry.Camera, got {type(camera)}")
+    cfg = merge_config(DEFAULT_CONFIG, config, "pose")
+    _check_config(cfg)
+    if len(uv) < 4:
+        return None
+    thr = float(cfg["threshold_px"])
+    found = METHODS[cfg["method"]](uv, X, camera, cfg)
+    if found is None:
+        return None
+    pose, iterations = found
+    if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+        return None
+    inliers, _ = _select(pose, uv, X, camera, thr)
+    if cfg["refine"] == "lm":
+        scale = sigma_from_threshold(thr)
+        for _ in range(REFINE_ROUNDS):
+            if inliers.sum() < max(4, int(cfg["min_inliers"])):
+                break
+            pose = _refine_lm(pose, uv[inliers], X[inliers], camera, scale)
+            new_inliers, _ = _select(pose, uv, X, camera, thr)
+            done = bool(np.array_equal(new_inliers, inliers))
+            inliers = new_inliers
+            if done:
+                break
+    inliers, e2 = _select(pose, uv, X, camera, thr)
+    num = int(inliers.sum())
+    if num < int(cfg["min_inliers"]):
+        return None
+    nll, _ = mlesac_negative_log_likelihood(e2, np.isfinite(e2), sigma_from_threshold(thr),
+                                            float(camera.width * camera.height))
+    return PoseEstimate(cam_from_world=pose, inliers=inliers, num_inliers=num,
+                        reprojection_rmse_px=float(np.sqrt(np.mean(e2[inliers]))),
+                        iterations=int(iterations), score=float(nll))
+
+
+def pose_confidence(est: PoseEstimate | None, num_matches: int) -> float:
+    """Heuristic confidence in [0, 1] that ``est`` (from ``num_matches`` matches) is correct.
+
+    ``z = 2 ln(n / 20) + ln(rho / 0.1) - 0.5 (rmse - 2)``, confidence ``= 1 / (1 + exp(-z))``,
+    with n inliers, inlier ratio ``rho = n / num_matches`` and inlier RMSE in px. It is 0.5 at
+    20 inliers, 10 % inliers, 2 px RMSE; ~0.99 at 100 inliers / 25 % / 1 px; ~0.06 at
+    12 inliers / 3 % / 3 px. Increasing in n (at fixed num_matches and RMSE), decreasing in
+    RMSE. Constants are hand-set, not fitted on data. 0 for None or num_matches <= 0.
+    """
+    if est is None or num_matches <= 0 or est.num_inliers <= 0:
+        return 0.0
+    n = float(est.num_inliers)
+    rho = min(1.0, n / float(num_matches))
+    rmse = est.reprojection_rmse_px if math.isfinite(est.reprojection_rmse_px) else 1e3
+    z = 2.0 * math.log(n / 20.0) + math.log(rho / 0.1) - 0.5 * (rmse - 2.0)
+    if z < -700.0:
+        return 0.0
+    return float(min(1.0, max(0.0, 1.0 / (1.0 + math.exp(-z)))))

@@ -1,0 +1,47 @@
+"""The full pipeline config: every stage's documented DEFAULT_CONFIG, and named presets.
+
+- ``paper``: the paper's method as published: exhaustive two-stage matching of every
+  (2D, 3D) pair (coarse tree over the N2 x N3 product, forest on survivors), confidence
+  > 0.5, two-way best matches, MLESAC + P3P, refinement.
+- ``fast`` (service default): a shortlist of candidate 3D keypoints per query keypoint in
+  front of the same Descriptor-Matcher, a smaller forest trained with hard negatives.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from core import candidates, features2d, features3d, localize_config, matcher, pose, trainingset
+from core.config import merge_config
+from core.errors import InvalidInputError
+
+STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
+    "features2d": features2d.DEFAULT_CONFIG,
+    "features3d": features3d.DEFAULT_CONFIG,
+    "trainingset": trainingset.DEFAULT_CONFIG,
+    "matcher": matcher.DEFAULT_CONFIG,
+    "candidates": candidates.DEFAULT_CONFIG,
+    "pose": pose.DEFAULT_CONFIG,
+    "localize": localize_config.DEFAULT_CONFIG,
+}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "fast": {
+        "trainingset": {"hard_negatives_per_positive": 2},
+        "matcher": {
+            "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
+        },
+        "candidates": {"enabled": True},
+    },
+}
+
+
+def build_config(preset: str = "paper", overrides: Mapping[str, Any] | None = None
+                 ) -> dict[str, Any]:
+    """Defaults of every stage, then the preset, then ``overrides`` (unknown keys raise)."""
+    if preset not in PRESETS:
+        raise InvalidInputError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    cfg = merge_config(STAGE_DEFAULTS, PRESETS[preset], "preset")
+    return merge_config(cfg, overrides, "config")
