@@ -113,8 +113,9 @@ class Pose:
 
     @property
     def center(self) -> np.ndarray:
-        """(3,) camera centre in world coordinates, metres."""
-        return -self.R.T @ self.t
+        """(3,) camera centre in world coordinates, metres (exact also for a slightly
+        non-orthonormal R, as in raw ground truth: solves R c = -t)."""
+        return -np.linalg.solve(self.R, self.t)
 
     @property
     def quat_wxyz(self) -> np.ndarray:

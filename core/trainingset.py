@@ -74,10 +74,13 @@ def zbuffer(K: np.ndarray, pose: Pose, xyz: np.ndarray, width: int, height: int)
     """Depth map (height, width) float64 metres of the nearest cloud point per pixel; inf = hole.
 
     Pixels are the projections rounded to whole numbers (paper, Eq. 9 and text)."""
-    uv, z = project(K, pose, xyz)
-    u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    ok = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    flat = (v[ok].astype(np.int64) * width + u[ok].astype(np.int64))
+    Xc = np.asarray(xyz) @ pose.R.T + pose.t
+    Xc = Xc[Xc[:, 2] > 1e-6]
+    z = Xc[:, 2]
+    u = np.rint(Xc[:, 0] / z * K[0, 0] + K[0, 2])
+    v = np.rint(Xc[:, 1] / z * K[1, 1] + K[1, 2])
+    ok = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    flat = v[ok].astype(np.int64) * width + u[ok].astype(np.int64)
     depth = np.full(width * height, np.inf)
     np.minimum.at(depth, flat, z[ok])
     return depth.reshape(height, width)
@@ -85,9 +88,14 @@ def zbuffer(K: np.ndarray, pose: Pose, xyz: np.ndarray, width: int, height: int)
 
 def block_min(depth: np.ndarray, tau: int) -> np.ndarray:
     """Minimum over a tau x tau block around each pixel (inf where the block is empty)."""
-    from scipy.ndimage import minimum_filter
+    import cv2
 
-    return minimum_filter(depth, size=int(tau), mode="constant", cval=np.inf)
+    d32 = np.where(np.isfinite(depth), depth, np.finfo(np.float32).max).astype(np.float32)
+    kernel = np.ones((int(tau), int(tau)), np.uint8)
+    out = cv2.erode(d32, kernel, borderType=cv2.BORDER_CONSTANT,
+                    borderValue=float(np.finfo(np.float32).max)).astype(np.float64)
+    out[out >= np.finfo(np.float32).max] = np.inf
+    return out
 
 
 def visible_keypoints(K: np.ndarray, pose: Pose, camera: Camera, kp_xyz: np.ndarray,

@@ -103,30 +103,25 @@ class TreeEnsemble:
         if not ok:
             raise MapFormatError("matcher tree arrays are inconsistent")
 
-    def predict_proba(self, X: np.ndarray, chunk: int = 8192) -> np.ndarray:
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """Mean positive probability over trees for rows X (M, n_features) -> (M,)."""
         X = np.asarray(X, dtype=np.float32)
         if X.ndim != 2 or X.shape[1] != self.n_features:
             raise InvalidInputError(f"X must be (M, {self.n_features}), got {X.shape}")
-        out = np.empty(len(X), np.float32)
-        for s in range(0, len(X), chunk):
-            Xc = X[s:s + chunk]
-            rows = np.arange(len(Xc))[:, None]
-            node = np.broadcast_to(self.roots, (len(Xc), self.n_trees)).copy()
-            for _ in range(self.depth):
-                go_left = Xc[rows, self.feature[node]] <= self.threshold[node]
-                node = np.where(go_left, self.left[node], self.right[node])
-            out[s:s + chunk] = self.proba[node].mean(axis=1)
-        return out
+        idx = np.arange(len(X))
+        return self.predict_pairs(X, np.zeros((len(X), 0), np.float32), idx, idx)
 
-    def predict_pairs(self, A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray,
-                      chunk: int = 8192) -> np.ndarray:
-        """Probabilities of concatenated rows [A[ia], B[ib]] without building all at once."""
-        out = np.empty(len(ia), np.float32)
-        for s in range(0, len(ia), chunk):
-            X = np.hstack([A[ia[s:s + chunk]], B[ib[s:s + chunk]]])
-            out[s:s + chunk] = self.predict_proba(X, chunk=chunk)
-        return out
+    def predict_pairs(self, A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray
+                      ) -> np.ndarray:
+        """Probabilities (M,) of the concatenated rows [A[ia], B[ib]], never materialised.
+
+        A: (N2, p), B: (N3, q) with p + q = n_features; compiled traversal (numba)."""
+        from core import treekernels
+
+        if A.shape[1] + B.shape[1] != self.n_features:
+            raise InvalidInputError("A and B widths must add up to the tree's feature count")
+        return treekernels.predict_pairs(A, B, ia, ib, self.left, self.right, self.feature,
+                                         self.threshold, self.proba, self.roots)
 
     def product_positive(self, A: np.ndarray, B: np.ndarray, tree: int = 0,
                          min_proba: float = 0.5) -> tuple[np.ndarray, np.ndarray]:

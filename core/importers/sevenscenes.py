@@ -17,9 +17,11 @@ cy = 235.7 px, (tx, ty) = (-2.9, +0.8) cm, mean edge distance 2.24 px. A paralla
 model (baseline fixed to 0, the README's model) fits best at f = 530.0, cx = 311.9,
 cy = 238.6 px with 2.42 px (README figure 525 / 315.5 / 237.3: 2.70 px); its best cx drifts
 from 308 px for edges at 1 m to 316 px at 3 m, which is the ~3 cm Kinect IR-RGB baseline.
-Held-out frames confirm the baseline model (2.37 vs 2.55 px and 2.13 vs 2.30 px). With
-the baseline, the scene's colour-camera pose is the depth camera's pose shifted by
-(tx, ty, 0); ``color_baseline=False`` keeps the depth pose and a parallax-free model.
+Held-out frames confirm it (2.37 vs 2.55 px, 2.13 vs 2.30 px), and so does multi-view
+colour consistency of the fused cloud (mean grey std per 2 cm voxel, 55 frames): baseline
+12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33. The scene's colour
+camera pose is the depth pose shifted by (tx, ty, 0); ``color_baseline=False`` keeps the
+depth pose with a parallax-free model (the brief's convention).
 
 The train frames' depth is fused into one coloured cloud averaged per voxel; query frames
 only contribute their image and pose. Rotations are projected to SO(3) (the ground truth
@@ -42,7 +44,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from core.errors import InvalidInputError, SceneFormatError
-from core.geometry import Camera, Pose
+from core.geometry import Camera, Pose, project_to_so3
 from core.scenes import PointCloud, image_record, write_scene
 
 DEPTH_F, DEPTH_CX, DEPTH_CY = 585.0, 320.0, 240.0
@@ -90,8 +92,8 @@ DEFAULT_REGISTRATION_NO_BASELINE = ColorRegistration(530.0, 530.0, 311.9, 238.6)
 
 @dataclass(frozen=True)
 class ImportReport:
-    """Outcome of ``import_7scenes``; ``color_intrinsics`` = (fx, fy, cx, cy) px,
-    ``color_offset`` = colour camera minus depth camera translation (tx, ty, tz) metres."""
+    """``color_intrinsics`` (fx, fy, cx, cy) px; ``color_offset`` (tx, ty, tz) m = colour
+    minus depth camera translation t; ``seconds`` wall time."""
 
     n_train: int
     n_query: int
@@ -108,21 +110,16 @@ def parse_slice(text: str) -> slice:
     Start/stop must be non-negative integers and step positive; stop may be omitted
     (= to the last frame). Raises InvalidInputError on anything else.
     """
-    if not isinstance(text, str) or not text.strip():
-        raise InvalidInputError("frame slice is empty; expected 'A:B' or 'A:B:STEP'")
-    parts = [p.strip() for p in text.strip().split(":")]
-    if len(parts) > 3:
-        raise InvalidInputError(f"frame slice {text!r} has more than three fields")
+    parts = [p.strip() for p in str(text).split(":")]
+    if len(parts) > 3 or parts == [""]:
+        raise InvalidInputError(f"frame slice {text!r}: expected 'A:B' or 'A:B:STEP'")
     try:
         vals = [int(p) if p else None for p in parts]
     except ValueError as e:
         raise InvalidInputError(f"frame slice {text!r}: fields must be integers") from e
-    if len(vals) == 1:
-        if vals[0] is None:
-            raise InvalidInputError(f"frame slice {text!r} is empty")
+    if len(vals) == 1 and vals[0] is not None:
         vals = [vals[0], vals[0] + 1]
-    start, stop = vals[0], vals[1]
-    step = vals[2] if len(vals) == 3 else None
+    start, stop, step = (vals + [None])[:3]
     if any(x is not None and x < 0 for x in (start, stop)):
         raise InvalidInputError(f"frame slice {text!r}: frame numbers must be >= 0")
     if step is not None and step <= 0:
@@ -169,18 +166,20 @@ def read_pose(src: Path, n: int) -> Pose:
         raise SceneFormatError(f"cannot read pose {path}: {e}") from e
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise SceneFormatError(f"pose {path} must be a finite 4x4 matrix, got {T.shape}")
-    return Pose.from_world_from_cam(T).orthonormalized()
+    # project R to SO(3) first, then keep the camera centre T[:3, 3] exactly (going through
+    # Pose.from_world_from_cam(T).orthonormalized() would move it by the ~1e-4 scale error)
+    R = project_to_so3(T[:3, :3]).T
+    return Pose(R, -R @ T[:3, 3])
 
 
 def read_frame(src: Path, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(colour (480, 640, 3) uint8 BGR, depth (480, 640) float32 metres, 0 = invalid)."""
     color = cv2.imread(str(src / f"frame-{n:06d}.color.jpg"), cv2.IMREAD_COLOR)
     raw = cv2.imread(str(src / f"frame-{n:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
-    if color is None or raw is None:
-        raise SceneFormatError(f"frame {n} in {src}: colour or depth image unreadable")
-    if color.shape[:2] != (HEIGHT, WIDTH) or raw.shape != (HEIGHT, WIDTH) or raw.dtype != np.uint16:
-        raise SceneFormatError(f"frame {n}: expected 640x480 colour and uint16 depth, got "
-                               f"{color.shape} and {raw.shape} {raw.dtype}")
+    if (color is None or raw is None or color.shape[:2] != (HEIGHT, WIDTH)
+            or raw.shape != (HEIGHT, WIDTH) or raw.dtype != np.uint16):
+        raise SceneFormatError(f"frame {n} in {src}: colour or depth unreadable or not "
+                               "640x480 (colour JPEG, uint16 depth PNG)")
     z = raw.astype(np.float32) * np.float32(1e-3)
     z[(raw == 0) | (raw == 65535) | (z < Z_MIN) | (z > Z_MAX)] = 0.0
     return color, z
@@ -206,12 +205,15 @@ def _edge_cost(reg: ColorRegistration, data: list[tuple[np.ndarray, np.ndarray]]
     for dist, e in data:
         uc, vc = reg.color_pixels(e[:, 0], e[:, 1], e[:, 2])
         m = (uc >= 0) & (uc < WIDTH - 1) & (vc >= 0) & (vc < HEIGHT - 1)
-        if not m.any():
+        k = int(m.sum())
+        if k == 0:
             continue
-        val = cv2.remap(dist, uc[m].astype(np.float32)[None], vc[m].astype(np.float32)[None],
-                        cv2.INTER_LINEAR)
+        maps = np.zeros((2, -(-k // 1024) * 1024), np.float32)  # cv2 maps: < 32767 per side
+        maps[0, :k], maps[1, :k] = uc[m], vc[m]
+        val = cv2.remap(dist, maps[0].reshape(-1, 1024), maps[1].reshape(-1, 1024),
+                        cv2.INTER_LINEAR).ravel()[:k]
         total += float(np.minimum(val, trunc).sum())
-        count += int(m.sum())
+        count += k
     return total / count if count else float("inf")
 
 
@@ -261,21 +263,29 @@ def _valid_mask(z: np.ndarray) -> np.ndarray:
     return (z > 0) & (zmax - z <= JUMP_REL * z) & (z - zmin <= JUMP_REL * z)
 
 
-_U, _V = np.meshgrid(np.arange(WIDTH, dtype=np.float32), np.arange(HEIGHT, dtype=np.float32))
+_V, _U = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
+_UN, _VN = (_U - DEPTH_CX) / DEPTH_F, (_V - DEPTH_CY) / DEPTH_F  # normalised depth rays
 
 
 def frame_points(color: np.ndarray, z: np.ndarray, pose: Pose, reg: ColorRegistration
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project one frame: world xyz (N, 3) float64 metres, rgb (N, 3) float32 0-255."""
+    """Back-project one frame: world xyz (N, 3) float64 metres, rgb (N, 3) float32 0-255.
+
+    ``color`` (480, 640, 3) BGR, ``z`` (480, 640) metres (0 = invalid), ``pose`` the
+    depth camera's cam_from_world. Colour is sampled bilinearly at the registered pixel.
+    """
     zz = np.where(z > 0, z, np.float32(1.0))
-    uc, vc = reg.color_pixels(_U, _V, zz)
-    uc, vc = uc.astype(np.float32), vc.astype(np.float32)
+    uc = (reg.fx * (_UN + np.float32(reg.tx) / zz) + reg.cx).astype(np.float32)
+    vc = (reg.fy * (_VN + np.float32(reg.ty) / zz) + reg.cy).astype(np.float32)
     m = _valid_mask(z) & (uc >= 0) & (uc <= WIDTH - 1) & (vc >= 0) & (vc <= HEIGHT - 1)
-    sampled = cv2.remap(color, uc, vc, cv2.INTER_LINEAR)
-    rgb = sampled[m][:, ::-1].astype(np.float32)
+    rgb = cv2.remap(color, uc, vc, cv2.INTER_LINEAR)[m][:, ::-1].astype(np.float32)
     zm = z[m].astype(np.float64)
-    xc = np.stack([(_U[m] - DEPTH_CX) / DEPTH_F * zm, (_V[m] - DEPTH_CY) / DEPTH_F * zm, zm], 1)
-    return xc @ pose.R + pose.center, rgb  # X_w = R^T (X_c - t)
+    xc, yc = _UN[m] * zm, _VN[m] * zm
+    R, c = pose.R, pose.center  # X_w = R^T (X_c - t) = R^T X_c + c (no BLAS for 3x3)
+    xyz = np.empty((len(zm), 3))
+    for j in range(3):
+        xyz[:, j] = R[0, j] * xc + R[1, j] * yc + R[2, j] * zm + c[j]
+    return xyz, rgb
 
 
 class VoxelAccumulator:
@@ -375,6 +385,7 @@ def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size:
         raise InvalidInputError(f"{len(both)} frames are both train and query, e.g. {both[0]}")
     if src.resolve() == dst.resolve():
         raise InvalidInputError("destination must differ from the source directory")
+    acc = VoxelAccumulator(voxel_size)
 
     reg = DEFAULT_REGISTRATION if color_baseline else DEFAULT_REGISTRATION_NO_BASELINE
     measured = False
@@ -390,7 +401,6 @@ def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size:
         report("registration", 1.0)
 
     fuse_ids = train_ids[::fuse_every]
-    acc = VoxelAccumulator(voxel_size)
     for k, (n, color, z) in enumerate(_prefetch(src, fuse_ids)):
         acc.add(*frame_points(color, z, read_pose(src, n), reg))
         report("fusion", (k + 1) / len(fuse_ids))
@@ -417,7 +427,3 @@ def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size:
                         (reg.fx, reg.fy, reg.cx, reg.cy), time.perf_counter() - t0,
                         (float(reg.tx), float(reg.ty), 0.0), measured)
 
-
-__all__ = ["ColorRegistration", "DEFAULT_REGISTRATION", "ImportReport", "VoxelAccumulator",
-           "frame_points", "import_7scenes", "list_frames", "measure_color_registration",
-           "parse_slice", "read_frame", "read_pose"]

@@ -1,0 +1,74 @@
+"""Benchmark: accuracy and per-stage latency of localization on a scene's query split.
+
+    .venv/bin/python bench/bench_localize.py MAP_DIR [MAP_DIR ...] --scene SCENE \
+        --out bench/results/localize.json
+
+Each map is evaluated on the same queries (in-process; image decode included in the total).
+Prints one table row per map and writes JSON with the summaries and per-stage p50/p95.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.evaluate import evaluate
+from core.mapio import load_map
+
+STAGES = ("features2d", "candidates", "matcher", "pose")
+
+
+def stage_stats(records: list[dict]) -> dict[str, dict[str, float]]:
+    out = {}
+    for s in (*STAGES, "latency_ms"):
+        vals = [r["timings_ms"].get(s) if s != "latency_ms" else r["latency_ms"] for r in records]
+        vals = [v for v in vals if v is not None]
+        if vals:
+            out[s] = {"p50": float(np.percentile(vals, 50)), "p95": float(np.percentile(vals, 95))}
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("maps", nargs="+")
+    ap.add_argument("--scene", required=True)
+    ap.add_argument("--split", default="query")
+    ap.add_argument("--out", default="bench/results/localize.json")
+    a = ap.parse_args()
+    results = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0]},
+               "scene": a.scene, "maps": {}}
+    for md in a.maps:
+        t0 = time.perf_counter()
+        m = load_map(md)
+        load_s = time.perf_counter() - t0
+        ev = evaluate(m, a.scene, a.split)
+        results["maps"][m.map_id] = {
+            "preset": m.meta.get("preset"), "n_keypoints3d": m.n_keypoints, "load_seconds": load_s,
+            "summary": ev["summary"], "stages_ms": stage_stats(ev["queries"]),
+            "queries": ev["queries"],
+        }
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(results, indent=1, default=lambda o: None))
+    hdr = (f"{'map':<20} {'preset':<7} {'loc%':>5} {'med cm':>7} {'med deg':>7} {'5cm5d':>6} "
+           + " ".join(f"{s[:8] + ' p50/p95':>17}" for s in (*STAGES, "latency_ms")))
+    print(hdr)
+    for mid, r in results["maps"].items():
+        s, st = r["summary"], r["stages_ms"]
+        cells = " ".join(
+            f"{st[k]['p50']:8.1f}/{st[k]['p95']:<8.1f}" if k in st else f"{'-':>17}"
+            for k in (*STAGES, "latency_ms"))
+        print(f"{mid:<20} {str(r['preset']):<7} {s['localized_fraction'] * 100:5.1f} "
+              f"{s['median_position_m'] * 100:7.2f} {s['median_rotation_deg']:7.3f} "
+              f"{s['within_5cm_5deg'] * 100:6.1f} {cells}")
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,474 @@
+"""3D keypoints (3D-SIFT or 3D-Harris) and RIFT descriptors on a coloured point cloud.
+
+Follows PCL's SIFTKeypoint, HarrisKeypoint3D, IntensityGradientEstimation and
+RIFTEstimation, as used by Nadeem et al. All lengths are metres in the cloud's world frame.
+
+Pipeline (``extract_3d``): voxel-downsample -> per-point intensity (0.299 R + 0.587 G +
+0.114 B, in [0, 1]), PCA normals and curvature -> keypoints -> RIFT descriptors.
+
+3D-SIFT evaluates the Gaussian scale space as PCL does (normalised Gaussian-weighted
+average of a per-point scalar) but on a voxel grid: each octave's cells (size
+max(voxel_size, sigma_octave / 2)) hold summed values and point counts, which are blurred
+with separable Gaussians (cascaded, truncated at 3 sigma) and divided. That is PCL's
+estimator with positions quantised to cell centres, at a fraction of the cost of
+neighbourhood sums. The default channel is intensity: keypoints then sit on colour-texture
+blobs and corners, which is what image SIFT finds (curvature keypoints, PCL's default for
+clouds without colour, land on geometry that image SIFT largely ignores).
+Normals are unoriented (sign arbitrary): every use here depends only on the tangent plane.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+from scipy.spatial import cKDTree
+
+from core.config import merge_config
+from core.errors import InvalidInputError
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "detector": "sift3d",        # "sift3d" (DoG on colour/curvature) or "harris3d" (geometry)
+    "voxel_size": 0.01,          # m; input is voxel-averaged to this before everything
+    "normal_radius": 0.03,       # m; PCA radius for normals/curvature (<= 30 nearest points)
+    "sift3d": {
+        "min_scale": 0.02,       # m; sigma of the first detected scale (octave 0)
+        "n_octaves": 3,          # octave o has base sigma min_scale * 2**o
+        "n_scales_per_octave": 3,
+        "min_contrast": 0.01,    # min |DoG| of intensity (intensity in [0, 1])
+        "min_contrast_curvature": 0.003,  # min |DoG| of surface variation (in [0, 1/3])
+        "edge_ratio": 10.0,      # max principal-curvature ratio of the DoG (as Lowe); 0 = off
+        "max_border_offset": 0.3,  # reject if the local weighted centroid is > this * sigma off
+        "channel": "intensity",  # "intensity", "curvature" or "both" (union)
+    },
+    "harris3d": {
+        "radius": 0.04,          # m; neighbourhood of the normal covariance
+        "threshold": 1e-3,       # min response (det of the mean n n^T, at most 1/27)
+        "nms_radius": 0.03,      # m; a keypoint is the largest response within this radius
+    },
+    "rift": {
+        "radius": 0.08,          # m; support radius
+        "n_rings": 4,            # distance bins
+        "n_bins": 8,             # gradient-orientation bins over [0, pi] (wrapping, as PCL)
+        "gradient_radius": 0.03,  # m; intensity-gradient fit radius (<= 30 nearest points)
+    },
+    "max_keypoints": 30000,      # strongest kept (0 = all)
+}
+
+_K_FIT = 30          # nearest-neighbour cap of PCA and gradient fits (PCL-style hybrid search)
+_K_LOCAL = 64        # cap for extremum / Harris neighbourhoods
+_CHUNK = 65536       # query points per vectorised chunk
+_MAX_CELLS = 1 << 25  # voxels per dense sub-grid of the scale space (128 MB of float32)
+_DEDUPE = 1.5        # keypoints closer than this many voxel sizes are merged
+
+
+@dataclass(frozen=True)
+class Keypoints3D:
+    """3D keypoints with descriptors.
+
+    xyz: (N, 3) float64 metres, world frame. descriptors: (N, D) float32, unit L2 norm
+    (all-zero where no gradient was seen), D = n_rings * n_bins. scale: (N,) float32
+    detection scale in metres (sigma; Harris: its radius). response: (N,) float32 (|DoG|
+    in channel units, or the Harris response).
+    """
+
+    xyz: np.ndarray
+    descriptors: np.ndarray
+    scale: np.ndarray
+    response: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = self.xyz.shape[0]
+        if self.xyz.shape != (n, 3) or self.descriptors.ndim != 2 or any(
+                a.shape[0] != n for a in (self.descriptors, self.scale, self.response)):
+            raise InvalidInputError("Keypoints3D arrays must share their first dimension")
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+
+def _config(config: Mapping[str, Any] | None) -> dict[str, Any]:
+    cfg = merge_config(DEFAULT_CONFIG, config, "features3d")
+    s, h, r = cfg["sift3d"], cfg["harris3d"], cfg["rift"]
+    pos = {"voxel_size": cfg["voxel_size"], "normal_radius": cfg["normal_radius"],
+           "sift3d.min_scale": s["min_scale"], "harris3d.radius": h["radius"],
+           "harris3d.nms_radius": h["nms_radius"], "rift.radius": r["radius"],
+           "rift.gradient_radius": r["gradient_radius"]}
+    ints = {"sift3d.n_octaves": s["n_octaves"], "rift.n_rings": r["n_rings"],
+            "sift3d.n_scales_per_octave": s["n_scales_per_octave"], "rift.n_bins": r["n_bins"]}
+    for k, v in pos.items():
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < np.inf:
+            raise InvalidInputError(f"features3d.{k} must be a positive number of metres")
+    for k, v in ints.items():
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise InvalidInputError(f"features3d.{k} must be a positive integer")
+    for k in ("min_contrast", "min_contrast_curvature", "edge_ratio", "max_border_offset"):
+        if isinstance(s[k], bool) or not isinstance(s[k], int | float) or not 0 <= s[k] < np.inf:
+            raise InvalidInputError(f"features3d.sift3d.{k} must be a number >= 0")
+    if not isinstance(h["threshold"], int | float) or not np.isfinite(h["threshold"]):
+        raise InvalidInputError("features3d.harris3d.threshold must be a finite number")
+    mk = cfg["max_keypoints"]
+    if isinstance(mk, bool) or not isinstance(mk, int) or mk < 0:
+        raise InvalidInputError("features3d.max_keypoints must be an integer >= 0")
+    if cfg["detector"] not in ("sift3d", "harris3d"):
+        raise InvalidInputError("features3d.detector must be 'sift3d' or 'harris3d'")
+    if s["channel"] not in ("intensity", "curvature", "both"):
+        raise InvalidInputError("features3d.sift3d.channel must be intensity|curvature|both")
+    return cfg
+
+
+def _points(name: str, a: object, cols: int = 3) -> np.ndarray:
+    """(N, cols) finite float64 array, N >= 1 (cols = 0: (N,) vector)."""
+    arr = np.asarray(a)
+    shape_ok = arr.ndim == 1 if cols == 0 else arr.ndim == 2 and arr.shape[1] == cols
+    if not shape_ok or arr.shape[0] == 0 or arr.dtype.kind not in "biuf":
+        want = "(N,)" if cols == 0 else f"(N, {cols})"
+        raise InvalidInputError(f"{name} must be a non-empty numeric {want} array, "
+                                f"got {arr.dtype} {arr.shape}")
+    arr = arr.astype(np.float64, copy=False)
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} must be finite")
+    return arr
+
+
+def _check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
+    pts = _points("xyz", xyz)
+    col = np.asarray(rgb)
+    if col.dtype != np.uint8 or col.shape != pts.shape:
+        raise InvalidInputError(f"rgb must be uint8 of shape {pts.shape}, got "
+                                f"{col.dtype} {col.shape}")
+    return pts, col
+
+
+def _cells(xyz: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel cells of size h: (inverse (N,), ijk (M, 3) int64 sorted, counts (M,))."""
+    q = np.floor(xyz / h).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    flat = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    uniq, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    return inv.ravel(), np.stack(np.unravel_index(uniq, tuple(dims)), axis=1), cnt
+
+
+def _cell_sums(inv: np.ndarray, m: int, values: np.ndarray) -> np.ndarray:
+    """(M, C) per-cell sums of (N, C) values."""
+    return np.stack([np.bincount(inv, values[:, c], m) for c in range(values.shape[1])], 1)
+
+
+def _voxelize(xyz: np.ndarray, rgb: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel centroids (M, 3) and their mean intensity (M,) in [0, 1]."""
+    inv, _, cnt = _cells(xyz, h)
+    inten = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
+    sums = _cell_sums(inv, cnt.size, np.column_stack([xyz, inten])) / cnt[:, None]
+    return sums[:, :3], sums[:, 3]
+
+
+def _normals_curvature(xyz: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """PCA over <= 30 nearest points within radius: unit normals (N, 3), unoriented, and
+    surface variation l0 / (l0 + l1 + l2) (N,) in [0, 1/3]."""
+    import open3d as o3d  # heavy import: only where needed
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+    pcd.estimate_covariances(o3d.geometry.KDTreeSearchParamHybrid(radius, _K_FIT))
+    w, v = np.linalg.eigh(np.asarray(pcd.covariances))
+    total = w.sum(axis=1)
+    curv = np.where(total > 0, w[:, 0] / np.maximum(total, 1e-300), 0.0)
+    return np.ascontiguousarray(v[:, :, 0]), curv
+
+
+def _knn(tree: cKDTree, q: np.ndarray, k: int, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Up to k neighbours within r: indices (Q, k) (missing -> 0) and validity mask."""
+    k = min(k, tree.n)
+    _, nb = tree.query(q, k=k, distance_upper_bound=r, workers=-1)
+    nb = nb.reshape(len(q), k)
+    valid = nb < tree.n
+    return np.where(valid, nb, 0), valid
+
+
+def _smooth_cells(ijk: np.ndarray, counts: np.ndarray, sums: np.ndarray,
+                  sigmas: np.ndarray) -> np.ndarray:
+    """Normalised Gaussian smoothing of cell data on dense sub-grids (slabs along axis 0).
+
+    ijk (M, 3) occupied cells in np.unique order; counts (M,); sums (M, C); sigmas (S,)
+    increasing, in cells. Returns (S, M, C) float32: sum_j G(c_i - c_j) sums_j over
+    sum_j G(c_i - c_j) counts_j, each level a cascaded blur of the previous one.
+    """
+    m, c = sums.shape
+    out = np.empty((len(sigmas), m, c), np.float32)
+    steps = np.sqrt(np.diff(np.concatenate([[0.0], np.asarray(sigmas) ** 2])))
+    halo = int(np.ceil(3.0 * sigmas[-1])) + 1
+    plane = int(np.prod(ijk[:, 1:].max(axis=0) + 1))
+    thick = max(1, _MAX_CELLS // plane - 2 * halo)
+    x = ijk[:, 0]
+    for a in range(0, int(x[-1]) + 1, thick):
+        c0, c1 = np.searchsorted(x, [a, a + thick])
+        s0, s1 = np.searchsorted(x, [a - halo, a + thick + halo])
+        if c0 == c1:
+            continue
+        lo = ijk[s0:s1].min(axis=0)
+        src, dst = tuple((ijk[s0:s1] - lo).T), tuple((ijk[c0:c1] - lo).T)
+        grids = np.zeros((c + 1, *(ijk[s0:s1].max(axis=0) - lo + 1)), np.float32)
+        grids[0][src] = counts[s0:s1]
+        for ch in range(c):
+            grids[ch + 1][src] = sums[s0:s1, ch]
+        for s, step in enumerate(steps):
+            for g in range(c + 1):
+                grids[g] = gaussian_filter(grids[g], step, mode="constant", truncate=3.0)
+            den = grids[0][dst]
+            for ch in range(c):
+                out[s, c0:c1, ch] = grids[ch + 1][dst] / den
+    return out
+
+
+def _verify(tree: cKDTree, ctr: np.ndarray, f: np.ndarray, idx: np.ndarray, sigma: float,
+            border: float, edge_ratio: float) -> np.ndarray:
+    """Mask of extrema idx of the DoG f (M,) that are neither at a cloud border nor on an edge.
+
+    Over the Gaussian-weighted (sigma) neighbourhood within 2 sigma: the tangent plane is the
+    PCA plane; border: the weighted centroid lies > border * sigma from the point in that
+    plane (the normalised blur makes spurious DoG extrema along borders and holes); edge:
+    Lowe's test tr(H)^2 / det(H) < (r + 1)^2 / r on a weighted quadratic fit of f, whose
+    Hessian H must also have the extremum's sign.
+    """
+    keep = np.zeros(len(idx), bool)
+    for i in range(0, len(idx), 8192):
+        ci = idx[i:i + 8192]
+        nb, valid = _knn(tree, ctr[ci], 6 * _K_LOCAL, 2.0 * sigma)
+        d = (ctr[nb] - ctr[ci][:, None]) / sigma
+        w = np.exp(-0.5 * np.einsum("qki,qki->qk", d, d)) * valid
+        w /= w.sum(axis=1, keepdims=True)
+        _, vec = np.linalg.eigh(np.einsum("qk,qki,qkj->qij", w, d, d))
+        u, v = np.einsum("qki,qi->qk", d, vec[:, :, 2]), np.einsum("qki,qi->qk", d, vec[:, :, 1])
+        ok = np.hypot((w * u).sum(axis=1), (w * v).sum(axis=1)) <= border
+        if edge_ratio > 0:
+            X = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=2)
+            A = np.einsum("qk,qki,qkj->qij", w, X, X) + 1e-9 * np.eye(6)
+            rhs = np.einsum("qk,qki,qk->qi", w, X, f[nb] - f[ci][:, None])
+            c = np.linalg.solve(A, rhs[..., None])[..., 0]
+            tr, det = 2 * (c[:, 3] + c[:, 5]), 4 * c[:, 3] * c[:, 5] - c[:, 4] ** 2
+            ok &= (det > 0) & (tr * np.sign(f[ci]) < 0)
+            ok &= tr * tr * edge_ratio < (edge_ratio + 1) ** 2 * det
+        keep[i:i + 8192] = ok
+    return keep
+
+
+def _extrema(tree: cKDTree, ctr: np.ndarray, dog: np.ndarray, s: int, radius: float,
+             thr: float) -> np.ndarray:
+    """Indices of points whose DoG at level s (dog (L, M)) is a sign-consistent extremum
+    over their radius neighbourhood at levels s-1, s, s+1 (PCL SIFTKeypoint), |DoG| >= thr."""
+    sgn = np.sign(dog[s])
+    v = sgn * dog[s]
+    cand = np.flatnonzero((v >= max(thr, 1e-12)) & (v > sgn * dog[s - 1])
+                          & (v > sgn * dog[s + 1]))
+    keep = []
+    for i in range(0, len(cand), _CHUNK):
+        ci = cand[i:i + _CHUNK]
+        nb, valid = _knn(tree, ctr[ci], _K_LOCAL, radius)
+        sg, vi = sgn[ci][:, None], v[ci]
+        near = [np.where(valid, sg * dog[t][nb], -np.inf).max(axis=1) for t in (s - 1, s, s + 1)]
+        keep.append(ci[(vi >= near[1]) & (vi > near[0]) & (vi > near[2])])
+    return np.concatenate(keep) if keep else np.zeros(0, np.int64)
+
+
+def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxel: float,
+                 sc: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """3D-SIFT: (positions (K, 3), scale (K,), |DoG| (K,), |DoG| / threshold (K,))."""
+    n = int(sc["n_scales_per_octave"])
+    vals = np.column_stack([v for v, _ in channels])
+    found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    for o in range(int(sc["n_octaves"])):
+        base = float(sc["min_scale"]) * 2.0 ** o
+        h = max(voxel, base / 2.0)
+        inv, ijk, cnt = _cells(xyz, h)
+        if cnt.size < 25:  # as PCL: stop when the octave has too few points
+            break
+        ctr = _cell_sums(inv, cnt.size, xyz) / cnt[:, None]
+        sigmas = base * 2.0 ** ((np.arange(n + 3) - 1.0) / n)
+        level = _smooth_cells(ijk, cnt, _cell_sums(inv, cnt.size, vals), sigmas / h)
+        dog = np.diff(level, axis=0)
+        tree = cKDTree(ctr)
+        for ch, (_, thr) in enumerate(channels):
+            for s in range(1, n + 1):
+                idx = _extrema(tree, ctr, dog[:, :, ch], s, max(0.75 * base, 1.5 * h), thr)
+                idx = idx[_verify(tree, ctr, dog[s, :, ch], idx, float(sigmas[s]),
+                                  float(sc["max_border_offset"]), float(sc["edge_ratio"]))]
+                resp = np.abs(dog[s, idx, ch]).astype(np.float64)
+                found.append((ctr[idx], np.full(len(idx), sigmas[s]), resp,
+                              resp / max(thr, 1e-12)))
+    if not found:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0)
+    p, sc_, r, score = (np.concatenate(a) for a in zip(*found, strict=True))
+    return p, sc_, r, score
+
+
+def _detect_harris(xyz: np.ndarray, normals: np.ndarray,
+                   hc: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """PCL HarrisKeypoint3D (HARRIS): indices (K,) and responses (K,) after threshold."""
+    tree, resp = cKDTree(xyz), np.empty(len(xyz))
+    for i in range(0, len(xyz), _CHUNK):
+        nb, valid = _knn(tree, xyz[i:i + _CHUNK], _K_LOCAL, float(hc["radius"]))
+        nn = normals[nb] * valid[..., None]
+        cov = np.einsum("qki,qkj->qij", nn, nn) / valid.sum(axis=1)[:, None, None]
+        tr = np.trace(cov, axis1=1, axis2=2)
+        resp[i:i + _CHUNK] = 0.04 + np.linalg.det(cov) - 0.04 * tr * tr
+    idx = np.flatnonzero(resp >= float(hc["threshold"]))
+    return idx, resp[idx]
+
+
+def _local_max(xyz: np.ndarray, score: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of points with no higher score (ties: lower index wins) within radius."""
+    if len(xyz) < 2:
+        return np.ones(len(xyz), bool)
+    pairs = cKDTree(xyz).query_pairs(radius, output_type="ndarray")
+    a, b = pairs[:, 0], pairs[:, 1]
+    loser = np.where((score[a] > score[b]) | ((score[a] == score[b]) & (a < b)), b, a)
+    keep = np.ones(len(xyz), bool)
+    keep[loser] = False
+    return keep
+
+
+def _detect(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
+            cfg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    vox = float(cfg["voxel_size"])
+    if cfg["detector"] == "harris3d":
+        hc = cfg["harris3d"]
+        idx, resp = _detect_harris(xyz, normals, hc)
+        keep = _local_max(xyz[idx], resp, float(hc["nms_radius"]))
+        pts, resp, score = xyz[idx[keep]], resp[keep], resp[keep]
+        scale = np.full(len(pts), float(hc["radius"]))
+    else:
+        sc = cfg["sift3d"]
+        channels = []
+        if sc["channel"] in ("intensity", "both"):
+            channels.append((inten, float(sc["min_contrast"])))
+        if sc["channel"] in ("curvature", "both"):
+            channels.append((curv, float(sc["min_contrast_curvature"])))
+        pts, scale, resp, score = _detect_sift(xyz, channels, vox, sc)
+        if len(pts):  # octave centroids -> nearest cloud point, then merge duplicates
+            pts = xyz[cKDTree(xyz).query(pts, workers=-1)[1]]
+        keep = _local_max(pts, score, _DEDUPE * vox)
+        pts, scale, resp, score = pts[keep], scale[keep], resp[keep], score[keep]
+    order = np.argsort(-score, kind="stable")
+    if cfg["max_keypoints"]:
+        order = order[:int(cfg["max_keypoints"])]
+    return pts[order], scale[order].astype(np.float32), resp[order].astype(np.float32)
+
+
+def detect_keypoints(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keypoints of a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8), after voxel
+    downsampling. Returns xyz (K, 3) float64 (cloud points), scale (K,) float32 metres,
+    response (K,) float32, strongest first."""
+    cfg = _config(config)
+    pts, col = _check_cloud(xyz, rgb)
+    vx, inten = _voxelize(pts, col, float(cfg["voxel_size"]))
+    normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
+    return _detect(vx, inten, normals, curv, cfg)
+
+
+def _intensity_gradient(tree: cKDTree, xyz: np.ndarray, inten: np.ndarray,
+                        normals: np.ndarray, idx: np.ndarray, radius: float) -> np.ndarray:
+    """PCL IntensityGradientEstimation at points idx: least-squares linear fit of intensity
+    over <= 30 nearest points within radius, projected to the tangent plane. (len(idx), 3),
+    intensity per metre."""
+    out = np.zeros((len(idx), 3))
+    for i in range(0, len(idx), _CHUNK):
+        ii = idx[i:i + _CHUNK]
+        nb, valid = _knn(tree, xyz[ii], _K_FIT, radius)
+        w = valid.astype(np.float64)
+        cnt = np.maximum(w.sum(axis=1), 1.0)[:, None]
+        p, f = xyz[nb], inten[nb]
+        d = (p - ((p * w[..., None]).sum(axis=1) / cnt)[:, None]) * w[..., None]
+        df = (f - ((f * w).sum(axis=1, keepdims=True) / cnt)) * w
+        A = np.einsum("qki,qkj->qij", d, d)
+        n = normals[ii]
+        # regularise along the normal (A is ~rank 2 on a surface), then project as PCL does
+        reg = (np.trace(A, axis1=1, axis2=2) + 1e-12)[:, None, None]
+        A += reg * (n[:, :, None] * n[:, None] + 1e-6 * np.eye(3))
+        g = np.linalg.solve(A, np.einsum("qki,qk->qi", d, df)[..., None])[..., 0]
+        g -= np.einsum("qi,qi->q", g, n)[:, None] * n
+        out[i:i + _CHUNK] = np.where(cnt >= 3, g, 0.0)
+    return out
+
+
+def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cloud: np.ndarray,
+                  keypoints_xyz: np.ndarray, config: Mapping[str, Any] | None = None
+                  ) -> np.ndarray:
+    """RIFT (Lazebnik et al. 2005, as PCL's RIFTEstimation) at keypoints (K, 3).
+
+    Cloud: xyz (N, 3) metres, intensity (N,) in [0, 1], normals (N, 3) unit (any sign).
+    config: a features3d config (uses "rift"). For every cloud point within rift.radius of
+    a keypoint (the keypoint itself excluded): ring position n_rings * d / radius, and the
+    angle in [0, pi] between its tangent-plane intensity gradient and the outward radial
+    direction (projected to its tangent plane) -> n_bins * angle / pi, wrapping as PCL;
+    bilinear soft binning weighted by gradient magnitude. Rows flatten (ring, bin) and
+    are L2-normalised. Returns (K, n_rings * n_bins) float32.
+    """
+    rc = _config(config)["rift"]
+    xyz = _points("xyz_cloud", xyz_cloud)
+    inten, normals = _points("intensity_cloud", intensity_cloud, 0), _points("normals_cloud",
+                                                                           normals_cloud)
+    kps = np.asarray(keypoints_xyz, np.float64).reshape(-1, 3) if np.size(keypoints_xyz) == 0 \
+        else _points("keypoints_xyz", keypoints_xyz)
+    if not len(inten) == len(normals) == len(xyz):
+        raise InvalidInputError("xyz_cloud, intensity_cloud and normals_cloud lengths differ")
+    nr, nbins, rad = int(rc["n_rings"]), int(rc["n_bins"]), float(rc["radius"])
+    dim = nr * nbins
+    desc = np.zeros((len(kps), dim))
+    if len(kps) == 0:
+        return desc.astype(np.float32)
+    tree = cKDTree(xyz)
+    seen = np.flatnonzero(np.isfinite(cKDTree(kps).query(xyz, distance_upper_bound=rad,
+                                                         workers=-1)[0]))
+    grad = np.zeros((len(xyz), 3))
+    grad[seen] = _intensity_gradient(tree, xyz, inten, normals, seen, float(rc["gradient_radius"]))
+    mag = np.linalg.norm(grad, axis=1)
+    step = 2048
+    for k0 in range(0, len(kps), step):
+        kp = kps[k0:k0 + step]
+        pr = cKDTree(kp).sparse_distance_matrix(tree, rad, output_type="ndarray")
+        i, j, d = pr["i"], pr["j"], pr["v"]
+        sel = d > 1e-9
+        i, j, d = i[sel], j[sel], d[sel]
+        r = xyz[j] - kp[i]
+        r -= np.einsum("qi,qi->q", r, normals[j])[:, None] * normals[j]
+        den = np.linalg.norm(r, axis=1) * mag[j]
+        cos = np.einsum("qi,qi->q", r, grad[j]) / np.where(den > 0, den, 1.0)
+        ang = np.where(den > 0, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+        dpos, gpos = np.minimum(d / rad, 1.0) * nr, ang / np.pi * nbins
+        d0, g0 = np.floor(dpos).astype(np.int64), np.floor(gpos).astype(np.int64)
+        fd, fg = dpos - d0, gpos - g0
+        for dd, wd in ((d0, 1 - fd), (d0 + 1, fd)):
+            for gg, wg in ((g0, 1 - fg), (g0 + 1, fg)):
+                ok = dd < nr
+                flat = i[ok] * dim + dd[ok] * nbins + gg[ok] % nbins
+                desc[k0:k0 + step] += np.bincount(flat, (wd * wg * mag[j])[ok],
+                                                  len(kp) * dim).reshape(len(kp), dim)
+    norm = np.linalg.norm(desc, axis=1, keepdims=True)
+    return (desc / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None,
+               progress: Callable[[str, float], None] | None = None) -> Keypoints3D:
+    """Full pipeline on a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8): voxel
+    downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``).
+    ``progress(stage, fraction in [0, 1])`` is called between stages."""
+    def say(stage: str, frac: float) -> None:
+        if progress is not None:
+            progress(stage, frac)
+
+    cfg = _config(config)
+    pts, col = _check_cloud(xyz, rgb)
+    say("voxel downsampling", 0.0)
+    vx, inten = _voxelize(pts, col, float(cfg["voxel_size"]))
+    say("normals", 0.05)
+    normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
+    say(f"{cfg['detector']} keypoints", 0.15)
+    kxyz, scale, resp = _detect(vx, inten, normals, curv, cfg)
+    say("rift descriptors", 0.6)
+    desc = describe_rift(vx, inten, normals, kxyz, cfg)
+    say("done", 1.0)
+    return Keypoints3D(kxyz, desc, scale, resp)

@@ -1,0 +1,238 @@
+"""Admin endpoints: auth, map listing/deletion, and build jobs (real builds, hot swap)."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import tarfile
+import time
+from pathlib import Path
+from typing import Any
+
+import anyio
+import httpx
+import pytest
+
+from app.jobs import BuildRequest, JobStore
+from tests.app.conftest import ADMIN, QUICK_OVERRIDES, Demo, assert_error, image_file, serve
+
+pytestmark = pytest.mark.anyio
+
+ADMIN_CALLS = [("POST", "/maps"), ("GET", "/maps"), ("GET", "/maps/demo"),
+               ("DELETE", "/maps/demo"), ("GET", "/jobs/0123")]
+
+
+def targz(src: Path, arcname: str = "scene") -> bytes:
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz", compresslevel=1) as tf:
+        tf.add(src, arcname=arcname)
+    return buf.getvalue()
+
+
+async def wait_job(c: httpx.AsyncClient, job_id: str, timeout: float = 150) -> dict[str, Any]:
+    with anyio.fail_after(timeout):
+        while True:
+            r = await c.get(f"/jobs/{job_id}", headers=ADMIN)
+            assert r.status_code == 200, r.text
+            job = r.json()
+            if job["state"] in ("succeeded", "failed"):
+                return job
+            await anyio.sleep(0.2)
+
+
+@pytest.mark.parametrize(("method", "path"), ADMIN_CALLS)
+async def test_admin_auth(models: Path, method: str, path: str) -> None:
+    async with serve(models) as (_, c):
+        assert_error(await c.request(method, path), 401, "unauthorized")
+        assert_error(await c.request(method, path, headers={"X-API-Key": "wrong"}), 403,
+                     "forbidden")
+        assert_error(await c.request(method, path, headers={"X-API-Key": ""}), 401)
+    async with serve(models, api_key=None) as (_, c):  # admin disabled
+        assert_error(await c.request(method, path, headers=ADMIN), 403, "forbidden")
+        assert_error(await c.request(method, path), 403, "forbidden")
+
+
+async def test_maps_listing_and_details(models: Path) -> None:
+    async with serve(models) as (app, c):
+        r = await c.get("/maps", headers=ADMIN)
+        assert r.status_code == 200
+        body = r.json()
+        assert body["default_map"] == "demo" and body["failed"] == []
+        (info,) = body["maps"]
+        m = app.state.scanloc.registry.get("demo")
+        assert info["id"] == "demo" and info["version"] == m.version
+        assert info["preset"] == "fast" and info["default"] is True
+        assert info["n_keypoints3d"] == m.n_keypoints > 0
+        assert info["created_at"].endswith("Z")
+        assert info["stats"]["n_train_images"] == 16
+        assert (await c.get("/maps/demo", headers=ADMIN)).json() == info
+        assert_error(await c.get("/maps/nope", headers=ADMIN), 404, "map_not_found")
+        assert_error(await c.get("/maps/..", headers=ADMIN), 404)  # normalised away
+        assert_error(await c.get("/maps/Bad.Id", headers=ADMIN), 400, "invalid_input")
+        assert_error(await c.get("/jobs/nope", headers=ADMIN), 404, "job_not_found")
+
+
+async def test_delete_maps(models: Path, demo: Demo) -> None:
+    shutil.copytree(models / "demo", models / "other")
+    async with serve(models) as (_, c):
+        assert_error(await c.delete("/maps/nope", headers=ADMIN), 404, "map_not_found")
+        assert_error(await c.delete("/maps/demo", headers=ADMIN), 409, "default_map")
+        r = await c.delete("/maps/other", headers=ADMIN)
+        assert r.status_code == 204 and r.content == b""
+        assert not (models / "other").exists()
+        assert_error(await c.get("/maps/other", headers=ADMIN), 404)
+        r = await c.delete("/maps/demo", params={"force": "true"}, headers=ADMIN)
+        assert r.status_code == 204 and not (models / "demo").exists()
+        assert_error(await c.get("/readyz"), 503, "not_ready")
+        q = demo.queries[0]
+        assert_error(await c.post("/localize", files=image_file(q.data), data=q.form()), 404)
+
+
+async def test_build_job_hot_swaps_the_served_map(models: Path, demo: Demo) -> None:
+    """Upload the scene as tar.gz: the job builds 'demo' anew and the service swaps it in
+    without a restart; queries then answer from the new version."""
+    q = demo.queries[0]
+    async with serve(models) as (app, c):
+        old_version = app.state.scanloc.registry.get("demo").version
+        r = await c.post("/maps", headers=ADMIN,
+                         data={"map_id": "demo", "preset": "fast",
+                               "config": json.dumps(QUICK_OVERRIDES)},
+                         files={"archive": ("scene.tar.gz", targz(demo.scene), "application/gzip")})
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert r.headers["location"] == f"/jobs/{job['id']}"
+        assert job["state"] in ("queued", "running") and job["map_id"] == "demo"
+        assert job["source"] == "upload" and job["progress"]["fraction"] < 1.0
+        # a second job for the same map while this one is active is refused
+        r2 = await c.post("/maps", headers=ADMIN, data={"map_id": "demo"},
+                          files={"archive": ("s.tgz", targz(demo.scene), "application/gzip")})
+        assert_error(r2, 409, "job_in_progress")
+        # the old map keeps serving during the build
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert r.status_code == 200 and r.json()["map_version"] == old_version
+        done = await wait_job(c, job["id"])
+        assert done["state"] == "succeeded", done
+        assert done["progress"] == {"stage": "done", "fraction": 1.0}
+        assert done["started_at"] and done["finished_at"] and done["error"] is None
+        new_version = done["map_version"]
+        assert new_version and new_version != old_version
+        info = (await c.get("/maps/demo", headers=ADMIN)).json()
+        assert info["version"] == new_version
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert r.status_code == 200 and r.json()["map_version"] == new_version
+        metrics = (await c.get("/metrics")).text
+        assert 'scanloc_jobs{state="succeeded"} 1.0' in metrics
+    assert not (models / ".uploads").exists() or not any((models / ".uploads").iterdir())
+    assert not (models / ".demo.work").exists()
+    async with serve(models) as (_, c):  # the new map is what a restart loads too
+        assert (await c.get("/maps/demo", headers=ADMIN)).json()["version"] == new_version
+
+
+async def test_failed_job_leaves_the_old_map_served(models: Path, demo: Demo,
+                                                    tmp_path: Path) -> None:
+    scene = tmp_path / "badscene"
+    shutil.copytree(demo.scene, scene)
+    (scene / "cloud.ply").write_bytes(b"ply\nthis is not a point cloud\n")
+    before = {p.name: p.read_bytes() for p in (models / "demo").iterdir()}
+    q = demo.queries[0]
+    async with serve(models, scene_root=tmp_path) as (app, c):
+        old_version = app.state.scanloc.registry.get("demo").version
+        r = await c.post("/maps", headers=ADMIN, json={"map_id": "demo", "scene_path": "badscene"})
+        assert r.status_code == 202, r.text
+        assert r.json()["source"] == "scene_path"
+        done = await wait_job(c, r.json()["id"])
+        assert done["state"] == "failed"
+        assert "cloud" in done["error"] and done["finished_at"]
+        assert (await c.get("/maps/demo", headers=ADMIN)).json()["version"] == old_version
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert r.status_code == 200 and r.json()["map_version"] == old_version
+        assert r.json()["success"] is True
+    assert {p.name: p.read_bytes() for p in (models / "demo").iterdir()} == before
+
+
+async def test_create_map_validation(models: Path, demo: Demo, tmp_path: Path) -> None:
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    root = tmp_path / "scenes"
+    shutil.copytree(demo.scene, root / "ok")
+    tgz = targz(demo.scene)
+    async with serve(models) as (_, c):  # scene_root unset: scene_path is disabled
+        r = await c.post("/maps", headers=ADMIN, json={"map_id": "x", "scene_path": "ok"})
+        assert_error(r, 403, "scene_path_disabled")
+    async with serve(models, scene_root=root) as (_, c):
+        cases: list[tuple[dict[str, Any], int, str]] = [
+            ({"json": {"map_id": "x", "scene_path": "../outside"}}, 400, "invalid_input"),
+            ({"json": {"map_id": "x", "scene_path": str(outside)}}, 400, "invalid_input"),
+            ({"json": {"map_id": "x", "scene_path": "missing"}}, 400, "invalid_input"),
+            ({"json": {"map_id": "../x", "scene_path": "ok"}}, 400, "invalid_input"),
+            ({"json": {"map_id": "x", "scene_path": "ok", "preset": "best"}}, 422,
+             "validation_error"),
+            ({"json": {"map_id": "x", "scene_path": "ok", "bogus": 1}}, 422, "validation_error"),
+            ({"json": {"scene_path": "ok"}}, 422, "validation_error"),
+            ({"json": {"map_id": "x", "scene_path": "ok", "config": {"nope": 1}}}, 400,
+             "invalid_input"),
+            ({"json": {"map_id": "x", "scene_path": "ok", "config": [1]}}, 422,
+             "validation_error"),
+            ({"json": {"map_id": "x"}}, 400, "invalid_input"),  # neither archive nor path
+            ({"json": ["x"]}, 400, "invalid_input"),
+            ({"content": b"{not json", "headers": {"content-type": "application/json"}}, 400,
+             "invalid_input"),
+            ({"content": b"map_id=x", "headers": {"content-type": "text/plain"}}, 415,
+             "unsupported_media_type"),
+            ({"data": {"map_id": "x", "scene_path": "ok"},
+              "files": {"archive": ("s.tgz", tgz, "application/gzip")}}, 400, "invalid_input"),
+            ({"data": {"map_id": "x", "config": "{bad"},
+              "files": {"archive": ("s.tgz", tgz, "application/gzip")}}, 400, "invalid_input"),
+            ({"data": {"map_id": "x", "archive": "scene.tgz"}}, 400, "invalid_input"),
+            ({"data": {"map_id": "x"}, "files": {"archive": ("s.txt", b"hello", "text/plain")}},
+             415, "unsupported_media_type"),
+            ({"data": {"map_id": "x"}, "files": {"archive": ("s.tgz", tgz[:5000], "x")}}, 400,
+             "invalid_input"),
+            ({"data": {"map_id": "x"}, "files": {"archive": ("s.tgz", targz(outside), "x")}},
+             400, "invalid_scene"),
+        ]
+        for kw, status, code in cases:
+            kw["headers"] = ADMIN | kw.get("headers", {})
+            r = await c.post("/maps", **kw)
+            assert_error(r, status, code)
+        assert (await c.get("/metrics")).text.count('scanloc_jobs{state="queued"} 0.0') == 1
+    assert not (models / "x").exists()
+    assert not (models / ".uploads").exists() or not any((models / ".uploads").iterdir())
+
+
+async def test_upload_size_limit(models: Path, demo: Demo) -> None:
+    async with serve(models, max_upload_bytes=1000) as (_, c):
+        r = await c.post("/maps", headers=ADMIN, data={"map_id": "x"},
+                         files={"archive": ("s.tgz", targz(demo.scene), "application/gzip")})
+        assert_error(r, 413, "payload_too_large")
+
+
+async def test_jobs_survive_restart_and_interrupted_ones_fail(models: Path,
+                                                              tmp_path: Path) -> None:
+    """A job record left 'running' by a process that died is failed at the next startup."""
+    store = JobStore(models / ".jobs.sqlite3")
+    running = store.create(BuildRequest("demo", "fast", None, tmp_path, "scene_path"))
+    store.update(running.id, state="running", started_at=time.time(), stage="features3d")
+    queued = store.create(BuildRequest("other", "paper", {"pose": {}}, tmp_path, "upload"))
+    done = store.create(BuildRequest("third", "fast", None, tmp_path, "upload"))
+    store.update(done.id, state="succeeded", map_version="v1", finished_at=time.time())
+    store.close()
+    async with serve(models) as (_, c):
+        j = (await c.get(f"/jobs/{running.id}", headers=ADMIN)).json()
+        assert j["state"] == "failed" and j["error"] == "interrupted by restart"
+        assert j["progress"]["stage"] == "features3d" and j["started_at"]
+        j = (await c.get(f"/jobs/{queued.id}", headers=ADMIN)).json()
+        assert j["state"] == "failed" and j["error"].startswith("interrupted by restart")
+        assert j["preset"] == "paper"
+        j = (await c.get(f"/jobs/{done.id}", headers=ADMIN)).json()
+        assert j["state"] == "succeeded" and j["map_version"] == "v1"
+
+
+def test_corrupt_job_database_is_moved_aside(tmp_path: Path) -> None:
+    db = tmp_path / ".jobs.sqlite3"
+    db.write_bytes(b"this is not sqlite" * 100)
+    store = JobStore(db)
+    assert store.counts() == {}
+    store.close()
+    assert list(tmp_path.glob(".jobs.sqlite3.corrupt-*"))

@@ -1,0 +1,169 @@
+"""Every bad /localize input gets a 4xx with the stable error body, never a 500."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.app.conftest import Demo, assert_error, image_file, serve
+
+pytestmark = pytest.mark.anyio
+
+
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def png_bomb(w: int, h: int) -> bytes:
+    """A tiny, well-formed PNG whose header claims w x h pixels."""
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr)
+            + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + _png_chunk(b"IEND", b""))
+
+
+@pytest.fixture
+def jpeg(demo: Demo) -> bytes:
+    return cv2.imencode(".jpg", cv2.imread(str(demo.queries[0].path)))[1].tobytes()
+
+
+def _bmp(demo: Demo) -> bytes:
+    return cv2.imencode(".bmp", cv2.imread(str(demo.queries[0].path)))[1].tobytes()
+
+
+async def test_image_content_errors(models: Path, demo: Demo, jpeg: bytes) -> None:
+    q = demo.queries[0]
+    cases = [
+        (b"", 400, "invalid_image"),                          # empty file
+        (b"this is not an image at all", 415, "unsupported_media_type"),
+        (b"GIF89a" + b"\x00" * 100, 415, "unsupported_media_type"),
+        (_bmp(demo), 415, "unsupported_media_type"),
+        (q.data[: len(q.data) // 2], 400, "invalid_image"),  # truncated PNG
+        (q.data[:40], 400, "invalid_image"),                 # PNG header only
+        (jpeg[: len(jpeg) // 2], 400, "invalid_image"),      # truncated JPEG
+        (b"\xff\xd8\xff" + b"\x00" * 200, 400, "invalid_image"),  # JPEG magic, garbage
+        (b"\x89PNG\r\n\x1a\n" + b"\x00" * 200, 400, "invalid_image"),
+        (png_bomb(100_000, 100_000), 413, "payload_too_large"),  # pixels, from the header
+    ]
+    async with serve(models) as (_, c):
+        for data, status, code in cases:
+            r = await c.post("/localize", files=image_file(data), data=q.form())
+            err = assert_error(r, status, code)
+            assert r.headers["content-type"] == "application/json"
+            assert "Traceback" not in err["message"]
+
+
+async def test_corrupt_png_body_is_400(models: Path, demo: Demo) -> None:
+    """Well-formed chunk structure, undecodable pixel data."""
+    q = demo.queries[0]
+    data = bytearray(q.data)
+    data[100:4000] = b"\x00" * 3900
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(bytes(data)), data=q.form())
+    assert r.status_code in (200, 400), r.text  # libpng may still decode a damaged IDAT
+    if r.status_code == 400:
+        assert_error(r, 400, "invalid_image")
+
+
+async def test_size_limits(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(models, max_image_bytes=10_000) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert_error(r, 413, "payload_too_large")
+        # far over the limit: refused by Content-Length before the body is parsed
+        r = await c.post("/localize", files=image_file(b"\x00" * (3 << 20)), data=q.form())
+        assert_error(r, 413, "payload_too_large")
+    async with serve(models, max_image_pixels=q.width * q.height - 1) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        err = assert_error(r, 413, "payload_too_large")
+        assert err["details"]["width"] == q.width and err["details"]["height"] == q.height
+
+
+@pytest.mark.parametrize("field", ["fx", "fy", "cx", "cy"])
+async def test_bad_intrinsics_name_the_field(models: Path, demo: Demo, field: str) -> None:
+    q = demo.queries[0]
+    bad_values = ["nan", "inf", "-inf", "abc", ""]
+    if field in ("fx", "fy"):
+        bad_values += ["0", "-525"]
+    async with serve(models) as (_, c):
+        form = q.form()
+        del form[field]
+        r = await c.post("/localize", files=image_file(q.data), data=form)
+        err = assert_error(r, 422, "validation_error")
+        assert err["details"]["fields"] == [field]
+        for v in bad_values:
+            r = await c.post("/localize", files=image_file(q.data), data=q.form(**{field: v}))
+            err = assert_error(r, 422, "validation_error")
+            assert err["details"]["fields"] == [field], (v, err)
+            assert err["message"].startswith(field)
+
+
+async def test_missing_image_and_non_multipart(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", data=q.form())
+        err = assert_error(r, 422, "validation_error")
+        assert err["details"]["fields"] == ["image"]
+        r = await c.post("/localize", json={"fx": 1})
+        assert_error(r, 422, "validation_error")
+        r = await c.post("/localize", files={"image": ("q.png", q.data, "image/png")},
+                         data=q.form(fx="525", width="abc"))
+        assert assert_error(r, 422)["details"]["fields"] == ["width"]
+
+
+async def test_size_mismatch(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        for extra, field in (({"width": q.width + 1}, "width"),
+                             ({"height": q.height // 2}, "height")):
+            r = await c.post("/localize", files=image_file(q.data), data=q.form(**extra))
+            err = assert_error(r, 422, "invalid_field")
+            assert err["details"]["field"] == field
+
+
+async def test_unknown_and_malformed_map_ids(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id="nope"))
+        assert_error(r, 404, "map_not_found")
+        for bad in ("../demo", "..", "Demo", "a/b", "demo/../demo", "/etc/passwd", "x" * 65,
+                    ".hidden", "d\x00emo", "demo%2F..", " demo"):
+            r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id=bad))
+            err = assert_error(r, 400, "invalid_input")
+            assert err["details"]["field"] == "map_id"
+
+
+async def test_default_map_missing_is_404(tmp_path: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(tmp_path / "empty") as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert_error(r, 404, "map_not_found")
+        assert_error(await c.get("/readyz"), 503, "not_ready")
+        assert (await c.get("/healthz")).status_code == 200
+
+
+async def test_http_errors_use_the_same_body(models: Path) -> None:
+    async with serve(models) as (_, c):
+        assert_error(await c.get("/no/such/route"), 404, "not_found")
+        assert_error(await c.get("/localize"), 405, "method_not_allowed")
+        r = await c.post("/localize", content=b"--x\r\ngarbage",
+                         headers={"content-type": "multipart/form-data; boundary=x"})
+        assert_error(r, r.status_code)
+        assert r.status_code in (400, 422)
+        r = await c.post("/localize", content=b"\x00" * 100,
+                         headers={"content-type": "multipart/form-data"})  # no boundary
+        assert_error(r, r.status_code)
+        assert r.status_code in (400, 422)
+
+
+def test_png_bomb_is_valid_png() -> None:
+    """The crafted header decodes as a PNG header (so the 413 above is the pixel check)."""
+    from app.imaging import inspect
+
+    info = inspect(png_bomb(7, 5), max_pixels=100)
+    assert (info.format, info.width, info.height) == ("png", 7, 5)
+    assert np.prod([info.width, info.height]) == 35

@@ -1,0 +1,127 @@
+"""Deployment files: the Dockerfile's inputs, the entrypoint, and `make serve`'s script run for
+real (uvicorn on a loopback port, queried with the exact curl line it prints)."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.app.conftest import Demo
+
+ROOT = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+
+
+def test_dockerfile_copies_existing_files_and_runs_as_non_root() -> None:
+    text = (ROOT / "Dockerfile").read_text()
+    copies = re.findall(r"^COPY\s+(.+)$", text, re.M)
+    assert copies
+    for line in copies:
+        *srcs, _dst = line.split()
+        for src in srcs:
+            assert (ROOT / src).exists(), f"Dockerfile copies missing {src}"
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    for line in copies:
+        for src in line.split()[:-1]:
+            assert src.split("/")[0] not in ignored, f".dockerignore drops {src}"
+    assert re.search(r"^FROM python:3\.11-slim", text, re.M)
+    assert re.search(r"^USER (?!root)\S+", text, re.M)
+    assert "VOLUME" in text and "HEALTHCHECK" in text and "/healthz" in text
+    assert "curl" not in text.split("HEALTHCHECK", 1)[1]
+
+
+@pytest.mark.parametrize("script", ["scripts/docker-entrypoint.sh", "scripts/serve.sh"])
+def test_scripts_are_executable_and_parse(script: str) -> None:
+    path = ROOT / script
+    assert os.access(path, os.X_OK), f"{script} is not executable"
+    subprocess.run(["bash", "-n", str(path)], check=True)
+
+
+def test_entrypoint_builds_no_map_when_one_exists(tmp_path: Path, models: Path) -> None:
+    """With a map present it goes straight to uvicorn (a stub here that prints its args)."""
+    stub = tmp_path / "bin"
+    stub.mkdir()
+    for name in ("uvicorn", "scanloc"):
+        (stub / name).write_text(f"#!/bin/sh\necho {name} \"$@\"\n")
+        (stub / name).chmod(0o755)
+    env = os.environ | {"PATH": f"{stub}:{os.environ['PATH']}", "SCANLOC_MODELS_DIR": str(models),
+                        "PORT": "8123"}
+    out = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh"), "--log-level",
+                          "debug"], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.strip() == ("uvicorn --factory app.main:create_app --host 0.0.0.0 --port 8123 "
+                           "--log-level debug")
+    empty = tmp_path / "empty"
+    env["SCANLOC_MODELS_DIR"] = str(empty)
+    out = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
+                         capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out[0] == f"scanloc demo-scene {empty}/.demo-scene --seed 0"
+    assert out[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset fast"
+    assert out[2].startswith("uvicorn --factory app.main:create_app")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_serve_script_end_to_end(models: Path, demo: Demo, tmp_path: Path) -> None:
+    port = _free_port()
+    env = os.environ | {"SCANLOC_MODELS_DIR": str(models), "SCANLOC_DEFAULT_MAP": "demo"}
+    log = open(tmp_path / "serve.log", "w+")  # noqa: SIM115 - closed in finally
+    proc = subprocess.Popen(["bash", str(ROOT / "scripts/serve.sh"), str(BIN), str(demo.scene),
+                             str(port)], env=env, stdout=subprocess.PIPE, stderr=log, text=True,
+                            start_new_session=True)
+    try:
+        assert proc.stdout is not None
+        line = ""
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not line.strip().startswith("curl"):
+            line = proc.stdout.readline()
+            assert line or proc.poll() is None, "serve.sh exited early"
+        args = shlex.split(line)
+        assert args[0] == "curl" and args[-1] == f"http://localhost:{port}/localize"
+        base = f"http://127.0.0.1:{port}"
+        with httpx.Client(timeout=60) as c:
+            deadline = time.monotonic() + 60
+            while True:
+                assert proc.poll() is None, (tmp_path / "serve.log").read_text()
+                try:
+                    if c.get(f"{base}/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                assert time.monotonic() < deadline, "server never became ready"
+                time.sleep(0.2)
+            fields = dict(a.split("=", 1) for a in args[1:-1] if "=" in a)
+            image = Path(fields.pop("image").lstrip("@"))
+            assert image.is_file()
+            if shutil.which("curl"):  # the printed line itself, as a user pastes it
+                out = subprocess.run(args, capture_output=True, text=True, timeout=60, check=True)
+                body = httpx.Response(200, content=out.stdout).json()
+            else:
+                body = c.post(f"{base}/localize", data=fields,
+                              files={"image": (image.name, image.read_bytes())}).json()
+            assert body["success"] is True, body
+            q = next(q for q in demo.queries if q.path.resolve() == image.resolve())
+            assert np.linalg.norm(np.array(body["camera_center"]) - q.center) < 0.05
+            assert "scanloc_http_requests_total" in c.get(f"{base}/metrics").text
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        log.close()

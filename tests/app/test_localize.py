@@ -1,0 +1,123 @@
+"""POST /localize on the real demo map: success close to ground truth, failure as 200."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+from pathlib import Path
+
+import anyio
+import cv2
+import numpy as np
+import pytest
+
+from app.conventions import cam_from_world_from_arkit
+from core.geometry import Pose
+from core.localize import LocalizationResult
+from tests.app.conftest import Demo, assert_error, image_file, serve
+
+pytestmark = pytest.mark.anyio
+
+STAGES = {"queue", "decode", "features2d", "candidates", "matcher", "pose", "total"}
+
+
+async def test_localize_demo_queries_close_to_ground_truth(models: Path, demo: Demo) -> None:
+    async with serve(models) as (app, c):
+        for q in demo.queries:
+            r = await c.post("/localize", files=image_file(q.data), data=q.form())
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert body["success"] is True, body
+            assert body["map_id"] == "demo"
+            assert body["map_version"] == app.state.scanloc.registry.get("demo").version
+            err = np.linalg.norm(np.array(body["camera_center"]) - q.center)
+            assert err < 0.05, f"{q.path.name}: camera centre {err:.3f} m from ground truth"
+            assert body["num_inliers"] >= 12 and body["num_matches"] >= body["num_inliers"]
+            assert 0.0 < body["confidence"] <= 1.0 and body["reason"] is None
+            assert set(body["timings_ms"]) == STAGES
+            assert body["timings_ms"]["total"] >= body["timings_ms"]["matcher"] > 0
+            pose = Pose.from_Rt(body["cam_from_world"]["rotation"],
+                                body["cam_from_world"]["translation"])
+            np.testing.assert_allclose(pose.center, body["camera_center"], atol=1e-9)
+            np.testing.assert_allclose(pose.quat_wxyz, body["cam_from_world"]["quaternion_wxyz"],
+                                       atol=1e-9)
+            back = cam_from_world_from_arkit(np.array(body["arkit_world_from_camera"]))
+            np.testing.assert_allclose(back.R, pose.R, atol=1e-9)
+            np.testing.assert_allclose(back.t, pose.t, atol=1e-9)
+
+
+async def test_localize_jpeg_with_explicit_size_and_map_id(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    ok, jpg = cv2.imencode(".jpg", cv2.imread(str(q.path)), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(jpg.tobytes(), "q.jpg", "image/jpeg"),
+                         data=q.form(map_id="demo", width=q.width, height=q.height))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["success"] is True
+    assert np.linalg.norm(np.array(body["camera_center"]) - q.center) < 0.05
+
+
+async def test_uniform_grey_image_is_200_with_success_false(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    grey = np.full((q.height, q.width, 3), 128, np.uint8)
+    png = cv2.imencode(".png", grey)[1].tobytes()
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(png), data=q.form())
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["success"] is False
+    assert body["reason"]
+    assert body["cam_from_world"] is None and body["camera_center"] is None
+    assert body["arkit_world_from_camera"] is None
+    assert body["confidence"] == 0.0 and body["num_inliers"] == 0
+    assert set(body["timings_ms"]) == STAGES
+
+
+async def test_in_flight_query_finishes_on_the_map_it_started_with(models: Path,
+                                                                  demo: Demo) -> None:
+    """Swapping a map while a query runs: that query answers from the old map, the next one
+    from the new map."""
+    started, release = threading.Event(), threading.Event()
+    seen: list[str] = []
+
+    def slow(m, image, camera):  # type: ignore[no-untyped-def]
+        seen.append(m.version)
+        started.set()
+        release.wait(10)
+        return LocalizationResult(False, None, 0, 0, 0, 0, 0.0, "fake", {})
+
+    q = demo.queries[0]
+    async with serve(models) as (app, c):
+        st = app.state.scanloc
+        st.localize = slow
+        old = st.registry.get("demo")
+        results = {}
+
+        async def first() -> None:
+            results["first"] = await c.post("/localize", files=image_file(q.data), data=q.form())
+
+        async with anyio.create_task_group() as tg:
+            tg.start_soon(first)
+            await anyio.to_thread.run_sync(started.wait, 10)
+            st.registry.put(dataclasses.replace(old, version="swapped-in"))
+            release.set()
+        second = await c.post("/localize", files=image_file(q.data), data=q.form())
+    assert results["first"].json()["map_version"] == old.version
+    assert second.json()["map_version"] == "swapped-in"
+    assert seen == [old.version, "swapped-in"]
+
+
+async def test_unexpected_exception_is_json_500(models: Path, demo: Demo) -> None:
+    def broken(m, image, camera):  # type: ignore[no-untyped-def]
+        raise RuntimeError("boom")
+
+    q = demo.queries[0]
+    async with serve(models) as (app, c):
+        app.state.scanloc.localize = broken
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert_error(r, 500, "internal")
+        assert "boom" not in r.text  # no internals leak
+        r = await c.get("/healthz")  # and the service keeps serving
+        assert r.status_code == 200
