@@ -68,7 +68,7 @@ class CandidateIndex:
         cfg = merge_config(DEFAULT_CONFIG, config, "candidates")
         try:
             desc, kp = a["cand_desc"].astype(np.float32), a["cand_kp3d"].astype(np.int64)
-            index = faiss.deserialize_index(np.ascontiguousarray(a["cand_index"], np.uint8))
+            index: Any = faiss.deserialize_index(np.ascontiguousarray(a["cand_index"], np.uint8))
         except (KeyError, RuntimeError) as e:
             raise MapFormatError(f"candidate index is missing or corrupt: {e}") from e
         if index.ntotal != len(desc) or len(kp) != len(desc):
@@ -97,6 +97,7 @@ def _make_index(desc: np.ndarray, cfg: Mapping[str, Any]) -> Any:
     import faiss
 
     d = desc.shape[1]
+    index: Any
     if cfg["index"] == "flat":
         index = faiss.IndexFlatL2(d)
     elif cfg["index"] == "hnsw":

@@ -54,7 +54,7 @@ def extract_2d(image: np.ndarray, config: Mapping[str, Any] | None = None) -> Fe
     """SIFT on a (H, W, 3) BGR or (H, W) grey uint8 image."""
     cfg = merge_config(DEFAULT_CONFIG, config, "features2d")
     gray = to_gray(image)
-    sift = cv2.SIFT_create(
+    sift = cv2.SIFT_create(  # type: ignore[attr-defined]
         nfeatures=int(cfg["max_keypoints"]), nOctaveLayers=int(cfg["n_octave_layers"]),
         contrastThreshold=float(cfg["contrast_threshold"]),
         edgeThreshold=float(cfg["edge_threshold"]), sigma=float(cfg["sigma"]),

@@ -19,7 +19,7 @@ Normals are unoriented (sign arbitrary): every use here depends only on the tang
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,13 +35,13 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "voxel_size": 0.01,          # m; input is voxel-averaged to this before everything
     "normal_radius": 0.03,       # m; PCA radius for normals/curvature (<= 30 nearest points)
     "sift3d": {
-        "min_scale": 0.02,       # m; sigma of the first detected scale (octave 0)
+        "min_scale": 0.01,       # m; sigma of the first detected scale (octave 0)
         "n_octaves": 3,          # octave o has base sigma min_scale * 2**o
         "n_scales_per_octave": 3,
-        "min_contrast": 0.01,    # min |DoG| of intensity (intensity in [0, 1])
-        "min_contrast_curvature": 0.003,  # min |DoG| of surface variation (in [0, 1/3])
+        "min_contrast": 0.005,   # min |DoG| of intensity (intensity in [0, 1])
+        "min_contrast_curvature": 0.005,  # min |DoG| of surface variation (in [0, 1/3])
         "edge_ratio": 10.0,      # max principal-curvature ratio of the DoG (as Lowe); 0 = off
-        "max_border_offset": 0.3,  # reject if the local weighted centroid is > this * sigma off
+        "max_border_offset": 0.6,  # reject if the local weighted centroid is > this * sigma off
         "channel": "intensity",  # "intensity", "curvature" or "both" (union)
     },
     "harris3d": {
@@ -61,7 +61,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
 _K_FIT = 30          # nearest-neighbour cap of PCA and gradient fits (PCL-style hybrid search)
 _K_LOCAL = 64        # cap for extremum / Harris neighbourhoods
 _CHUNK = 65536       # query points per vectorised chunk
-_MAX_CELLS = 1 << 25  # voxels per dense sub-grid of the scale space (128 MB of float32)
+_MAX_CELLS = 1 << 26  # voxels per dense block of the scale space (256 MB of float32)
 _DEDUPE = 1.5        # keypoints closer than this many voxel sizes are merged
 
 
@@ -188,38 +188,72 @@ def _knn(tree: cKDTree, q: np.ndarray, k: int, r: float) -> tuple[np.ndarray, np
     return np.where(valid, nb, 0), valid
 
 
-def _smooth_cells(ijk: np.ndarray, counts: np.ndarray, sums: np.ndarray,
-                  sigmas: np.ndarray) -> np.ndarray:
-    """Normalised Gaussian smoothing of cell data on dense sub-grids (slabs along axis 0).
+def _blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Split cells base (M, 3) >= 0 into occupied blocks (halved along their longest axis
+    until a block with its halo fits _MAX_CELLS): yields (points inside, points within
+    halo cells of the block)."""
+    edge = base.max(axis=0) + 1
+    while np.prod(edge + 4 * halo) > _MAX_CELLS and edge.max() > 2 * halo:  # + zero padding
+        edge[np.argmax(edge)] = (edge.max() + 1) // 2
+    blk = base // edge
+    dims = tuple(int(v) for v in blk.max(axis=0) + 1)
+    key = np.ravel_multi_index(tuple(blk.T), dims)
+    order = np.argsort(key, kind="stable")
+    ukey, start = np.unique(key[order], return_index=True)
+    stop = np.append(start[1:], len(order))
+    near = np.array([[i // 9 - 1, i // 3 % 3 - 1, i % 3 - 1] for i in range(27)])
+    for k in range(len(ukey)):
+        b = np.array(np.unravel_index(ukey[k], dims))
+        nb = b + near
+        nb = nb[np.all((nb >= 0) & (nb < dims), axis=1)]
+        keys = np.ravel_multi_index(tuple(nb.T), dims)
+        pos = np.minimum(np.searchsorted(ukey, keys), len(ukey) - 1)
+        pos = pos[ukey[pos] == keys]
+        src = np.concatenate([order[start[p]:stop[p]] for p in pos])
+        inside = np.all((base[src] >= b * edge - halo) & (base[src] < (b + 1) * edge + halo), 1)
+        yield order[start[k]:stop[k]], src[inside]
 
-    ijk (M, 3) occupied cells in np.unique order; counts (M,); sums (M, C); sigmas (S,)
-    increasing, in cells. Returns (S, M, C) float32: sum_j G(c_i - c_j) sums_j over
-    sum_j G(c_i - c_j) counts_j, each level a cascaded blur of the previous one.
+
+def _smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
+                   sigmas: np.ndarray) -> np.ndarray:
+    """Normalised Gaussian smoothing of point data on dense grids (occupied blocks only).
+
+    pos (M, 3) positions in grid units; counts (M,) weights; sums (M, C) weighted values;
+    sigmas (S,) increasing, in grid units. Points are splatted trilinearly, blurred (cascade
+    of separable Gaussians, truncated at 3 sigma; the two tents' variance 1/3 is taken off)
+    and read back trilinearly. Returns (S, M, C) float32 estimates of
+    sum_j G(p_i - p_j) sums_j / sum_j G(p_i - p_j) counts_j.
     """
     m, c = sums.shape
     out = np.empty((len(sigmas), m, c), np.float32)
-    steps = np.sqrt(np.diff(np.concatenate([[0.0], np.asarray(sigmas) ** 2])))
-    halo = int(np.ceil(3.0 * sigmas[-1])) + 1
-    plane = int(np.prod(ijk[:, 1:].max(axis=0) + 1))
-    thick = max(1, _MAX_CELLS // plane - 2 * halo)
-    x = ijk[:, 0]
-    for a in range(0, int(x[-1]) + 1, thick):
-        c0, c1 = np.searchsorted(x, [a, a + thick])
-        s0, s1 = np.searchsorted(x, [a - halo, a + thick + halo])
-        if c0 == c1:
-            continue
-        lo = ijk[s0:s1].min(axis=0)
-        src, dst = tuple((ijk[s0:s1] - lo).T), tuple((ijk[c0:c1] - lo).T)
-        grids = np.zeros((c + 1, *(ijk[s0:s1].max(axis=0) - lo + 1)), np.float32)
-        grids[0][src] = counts[s0:s1]
-        for ch in range(c):
-            grids[ch + 1][src] = sums[s0:s1, ch]
+    var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
+    steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
+    reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
+    base = np.floor(pos - pos.min(axis=0)).astype(np.int64)
+    frac, vals = pos - pos.min(axis=0) - base, np.column_stack([counts, sums])
+    corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
+
+    def taps(idx: np.ndarray, origin: np.ndarray, shape: tuple[int, ...]
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Flat grid indices (n, 8) and trilinear weights (n, 8) of points idx."""
+        f = frac[idx, None, :]
+        w = np.prod(np.where(corner[None] == 1, f, 1.0 - f), axis=2)
+        cell = (base[idx, None, :] - origin + corner[None]).reshape(-1, 3)
+        return np.ravel_multi_index(tuple(cell.T), shape).reshape(-1, 8), w
+
+    for dst, src in _blocks(base, reach + 2):
+        # zero padding by the reach keeps what the cascade spreads outwards: exact blur
+        origin = base[src].min(axis=0) - reach
+        shape = tuple(int(v) for v in base[src].max(axis=0) - origin + 2 + reach)
+        fs, ws = taps(src, origin, shape)
+        fd, wd = taps(dst, origin, shape)
+        grids = [np.bincount(fs.ravel(), (ws * vals[src, g, None]).ravel(), int(np.prod(shape)))
+                 .astype(np.float32).reshape(shape) for g in range(c + 1)]
         for s, step in enumerate(steps):
-            for g in range(c + 1):
-                grids[g] = gaussian_filter(grids[g], step, mode="constant", truncate=3.0)
-            den = grids[0][dst]
-            for ch in range(c):
-                out[s, c0:c1, ch] = grids[ch + 1][dst] / den
+            for g in grids:  # in place (ndimage filters line by line through a buffer)
+                gaussian_filter(g, step, output=g, mode="constant", truncate=3.0)
+            got = [(g.ravel()[fd] * wd).sum(axis=1) for g in grids]
+            out[s, dst] = np.column_stack(got[1:]) / got[0][:, None]
     return out
 
 
@@ -281,18 +315,18 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
     found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for o in range(int(sc["n_octaves"])):
         base = float(sc["min_scale"]) * 2.0 ** o
-        h = max(voxel, base / 2.0)
-        inv, ijk, cnt = _cells(xyz, h)
+        h = max(voxel, float(sc["min_scale"]) / 2.0) * 2.0 ** o
+        inv, _, cnt = _cells(xyz, h)
         if cnt.size < 25:  # as PCL: stop when the octave has too few points
             break
         ctr = _cell_sums(inv, cnt.size, xyz) / cnt[:, None]
         sigmas = base * 2.0 ** ((np.arange(n + 3) - 1.0) / n)
-        level = _smooth_cells(ijk, cnt, _cell_sums(inv, cnt.size, vals), sigmas / h)
+        level = _smooth_points(ctr / h, cnt, _cell_sums(inv, cnt.size, vals), sigmas / h)
         dog = np.diff(level, axis=0)
         tree = cKDTree(ctr)
         for ch, (_, thr) in enumerate(channels):
             for s in range(1, n + 1):
-                idx = _extrema(tree, ctr, dog[:, :, ch], s, max(0.75 * base, 1.5 * h), thr)
+                idx = _extrema(tree, ctr, dog[:, :, ch], s, 1.5 * h, thr)
                 idx = idx[_verify(tree, ctr, dog[s, :, ch], idx, float(sigmas[s]),
                                   float(sc["max_border_offset"]), float(sc["edge_ratio"]))]
                 resp = np.abs(dog[s, idx, ch]).astype(np.float64)
@@ -409,44 +443,51 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
     """
     rc = _config(config)["rift"]
     xyz = _points("xyz_cloud", xyz_cloud)
-    inten, normals = _points("intensity_cloud", intensity_cloud, 0), _points("normals_cloud",
-                                                                           normals_cloud)
-    kps = np.asarray(keypoints_xyz, np.float64).reshape(-1, 3) if np.size(keypoints_xyz) == 0 \
-        else _points("keypoints_xyz", keypoints_xyz)
+    inten = _points("intensity_cloud", intensity_cloud, 0)
+    normals = _points("normals_cloud", normals_cloud)
+    kps = np.asarray(keypoints_xyz)
+    kps = np.zeros((0, 3)) if kps.size == 0 else _points("keypoints_xyz", kps)
     if not len(inten) == len(normals) == len(xyz):
         raise InvalidInputError("xyz_cloud, intensity_cloud and normals_cloud lengths differ")
     nr, nbins, rad = int(rc["n_rings"]), int(rc["n_bins"]), float(rc["radius"])
-    dim = nr * nbins
-    desc = np.zeros((len(kps), dim))
+    dim, wide = nr * nbins, (nr + 2) * nbins  # wide: rings nr, nr + 1 catch d ~ radius
     if len(kps) == 0:
-        return desc.astype(np.float32)
+        return np.zeros((0, dim), np.float32)
     tree = cKDTree(xyz)
     seen = np.flatnonzero(np.isfinite(cKDTree(kps).query(xyz, distance_upper_bound=rad,
                                                          workers=-1)[0]))
     grad = np.zeros((len(xyz), 3))
     grad[seen] = _intensity_gradient(tree, xyz, inten, normals, seen, float(rc["gradient_radius"]))
     mag = np.linalg.norm(grad, axis=1)
-    step = 2048
+    unit = (grad / np.where(mag > 0, mag, 1.0)[:, None]).astype(np.float32)
+    origin = xyz.mean(axis=0)  # float32 offsets stay precise for georeferenced clouds
+    xyz32, nrm32 = (xyz - origin).astype(np.float32), normals.astype(np.float32)
+    mag32 = mag.astype(np.float32)
+    desc = np.zeros((len(kps), dim))
+    order = cKDTree(kps).indices  # spatially coherent chunks make the pair search cheaper
+    step = 4096
     for k0 in range(0, len(kps), step):
-        kp = kps[k0:k0 + step]
+        kp = kps[order[k0:k0 + step]]
         pr = cKDTree(kp).sparse_distance_matrix(tree, rad, output_type="ndarray")
-        i, j, d = pr["i"], pr["j"], pr["v"]
-        sel = d > 1e-9
-        i, j, d = i[sel], j[sel], d[sel]
-        r = xyz[j] - kp[i]
-        r -= np.einsum("qi,qi->q", r, normals[j])[:, None] * normals[j]
-        den = np.linalg.norm(r, axis=1) * mag[j]
-        cos = np.einsum("qi,qi->q", r, grad[j]) / np.where(den > 0, den, 1.0)
-        ang = np.where(den > 0, np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
-        dpos, gpos = np.minimum(d / rad, 1.0) * nr, ang / np.pi * nbins
-        d0, g0 = np.floor(dpos).astype(np.int64), np.floor(gpos).astype(np.int64)
-        fd, fg = dpos - d0, gpos - g0
-        for dd, wd in ((d0, 1 - fd), (d0 + 1, fd)):
-            for gg, wg in ((g0, 1 - fg), (g0 + 1, fg)):
-                ok = dd < nr
-                flat = i[ok] * dim + dd[ok] * nbins + gg[ok] % nbins
-                desc[k0:k0 + step] += np.bincount(flat, (wd * wg * mag[j])[ok],
-                                                  len(kp) * dim).reshape(len(kp), dim)
+        sel = (pr["v"] > 1e-9) & (mag[pr["j"]] > 0)
+        i, j, d = pr["i"][sel], pr["j"][sel], pr["v"][sel].astype(np.float32)
+        r = xyz32[j] - (kp - origin).astype(np.float32)[i]
+        rn, rg = np.einsum("qi,qi->q", r, nrm32[j]), np.einsum("qi,qi->q", r, unit[j])
+        rt = np.sqrt(np.maximum(d * d - rn * rn, 0.0))  # radial length in the tangent plane
+        cos = np.where(rt > 0, rg / np.where(rt > 0, rt, 1.0), 1.0)
+        gpos = np.arccos(np.clip(cos, -1.0, 1.0)) * (nbins / np.pi)
+        dpos = d * (nr / rad)
+        d0, g0 = dpos.astype(np.int64), gpos.astype(np.int64)
+        w = mag32[j]
+        wd1 = w * (dpos - d0)
+        fg = gpos - g0
+        base = i * wide + d0 * nbins
+        acc = np.zeros(len(kp) * wide)
+        for off, wd in ((0, w - wd1), (nbins, wd1)):
+            for gg, wg in ((g0 % nbins, 1.0 - fg), ((g0 + 1) % nbins, fg)):
+                acc += np.bincount(base + off + gg, wd * wg, len(kp) * wide)
+        acc = acc.reshape(len(kp), nr + 2, nbins)[:, :nr]
+        desc[order[k0:k0 + step]] = acc.reshape(len(kp), dim)
     norm = np.linalg.norm(desc, axis=1, keepdims=True)
     return (desc / np.where(norm > 0, norm, 1.0)).astype(np.float32)
 

@@ -13,10 +13,12 @@ import numpy as np
 from core.errors import InvalidInputError
 
 
-def check_array(name: str, a: object, shape: tuple[int | None, ...], finite: bool = True) -> np.ndarray:
+def check_array(name: str, a: object, shape: tuple[int | None, ...],
+                finite: bool = True) -> np.ndarray:
     """Return ``a`` as a float64 array of the given shape (None = any size), or raise."""
     arr = np.asarray(a, dtype=np.float64)
-    if arr.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)):
+    if arr.ndim != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, arr.shape, strict=True)):
         raise InvalidInputError(f"{name} must have shape {shape}, got {arr.shape}")
     if finite and not np.all(np.isfinite(arr)):
         raise InvalidInputError(f"{name} must be finite")
@@ -89,7 +91,8 @@ class Camera:
     @classmethod
     def from_K(cls, K: np.ndarray, width: int, height: int) -> Camera:
         K = check_array("K", K, (3, 3))
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                   int(width), int(height))
 
 
 @dataclass(frozen=True)

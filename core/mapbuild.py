@@ -62,7 +62,7 @@ def _cached(path: Path, key: str) -> dict[str, np.ndarray] | None:
 
 def _store(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, _key=np.array(key), **arrays)
+    np.savez(tmp, _key=np.array(key), **arrays)  # type: ignore[arg-type]
     tmp.replace(path)
 
 

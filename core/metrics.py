@@ -70,12 +70,14 @@ def format_table(summary: dict[str, Any]) -> str:
     lines = ["error            median       P25          P50          P75          P90"]
     for key, unit, label in (("position_m", "m", "position"), ("rotation_deg", "d", "rotation")):
         d = summary[key]
-        row = [fm(summary[f"median_{key}"], unit)] + [fm(d[f"p{q}"], unit) for q in (25, 50, 75, 90)]
+        row = [fm(summary[f"median_{key}"], unit)]
+        row += [fm(d[f"p{q}"], unit) for q in (25, 50, 75, 90)]
         lines.append(f"{label:<16} " + " ".join(f"{c:<12}" for c in row))
     lines.append(
         f"queries {summary['queries']}, localized {summary['localized_fraction']:.1%}, "
-        f"(5cm,5deg) {summary['within_5cm_5deg']:.1%}, (10cm,5deg) {summary['within_10cm_5deg']:.1%}, "
-        f"(25cm,2deg) {summary['within_25cm_2deg']:.1%}, latency p50 {summary['latency_ms_p50']:.0f} ms "
-        f"p95 {summary['latency_ms_p95']:.0f} ms"
+        f"(5cm,5deg) {summary['within_5cm_5deg']:.1%}, "
+        f"(10cm,5deg) {summary['within_10cm_5deg']:.1%}, "
+        f"(25cm,2deg) {summary['within_25cm_2deg']:.1%}, "
+        f"latency p50 {summary['latency_ms_p50']:.0f} ms p95 {summary['latency_ms_p95']:.0f} ms"
     )
     return "\n".join(lines)

@@ -41,7 +41,8 @@ class PointCloud:
         if self.xyz.ndim != 2 or self.xyz.shape[1] != 3:
             raise SceneFormatError(f"cloud xyz must be (N, 3), got {self.xyz.shape}")
         if self.rgb.shape != self.xyz.shape:
-            raise SceneFormatError(f"cloud rgb must match xyz {self.xyz.shape}, got {self.rgb.shape}")
+            raise SceneFormatError(
+                f"cloud rgb must match xyz {self.xyz.shape}, got {self.rgb.shape}")
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -65,7 +66,7 @@ def read_cloud(path: Path) -> PointCloud:
 
     if not path.is_file():
         raise SceneFormatError(f"point cloud not found: {path}")
-    pcd = o3d.io.read_point_cloud(str(path))
+    pcd = o3d.io.read_point_cloud(str(path))  # type: ignore[arg-type]
     xyz = np.asarray(pcd.points, dtype=np.float64)
     if len(xyz) == 0:
         raise SceneFormatError(f"point cloud is empty or unreadable: {path}")

@@ -168,8 +168,12 @@ def sample_negatives(pos_kp3d: np.ndarray, pos_desc2d: np.ndarray, kp_xyz: np.nd
     if n_hard > 0 and P > 1:
         # nearest other positives in 2D descriptor space whose 3D keypoint is far: the
         # confusions a descriptor shortlist produces at query time
+        import faiss  # exact L2 kNN with BLAS; a k-d tree is brute force in 128-D anyway
+
         k = min(P, n_hard * 4 + 1)
-        _, nn = cKDTree(pos_desc2d).query(pos_desc2d, k=k, workers=-1)
+        index = faiss.IndexFlatL2(pos_desc2d.shape[1])
+        index.add(np.ascontiguousarray(pos_desc2d, np.float32))
+        _, nn = index.search(np.ascontiguousarray(pos_desc2d, np.float32), k)
         base = np.repeat(np.arange(P), k)
         cand = pos_kp3d[nn.reshape(-1)]
         ok = _valid_negative(pos_kp3d[base], cand, kp_xyz, desc3d, beta, gamma)

@@ -4,7 +4,11 @@ first call (cached on disk where the package directory is writable)."""
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import config, njit, prange
+
+# OpenMP (libgomp, which open3d needs anyway) before numba's own workqueue; the TBB found on
+# some machines is too old for numba and only produces a warning.
+config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # Creates the virtual environment and installs scanloc with its dev tools, idempotently.
-# open3d needs Debian's libusb-1.0-0 and libgomp1; install them when missing and we can.
+# open3d needs Debian's libusb-1.0-0, libgomp1, libGL/libEGL; install them when missing and we can.
 set -euo pipefail
 PY="${1:-python3}"
 VENV="${2:-.venv}"
 need_pkgs=()
-for lib in libusb-1.0.so.0 libgomp.so.1; do
+for lib in libusb-1.0.so.0 libgomp.so.1 libGL.so.1 libEGL.so.1; do
   if ! ldconfig -p 2>/dev/null | grep -q "$lib"; then
     case "$lib" in
       libusb-1.0.so.0) need_pkgs+=(libusb-1.0-0) ;;
       libgomp.so.1) need_pkgs+=(libgomp1) ;;
+      libGL.so.1) need_pkgs+=(libgl1) ;;
+      libEGL.so.1) need_pkgs+=(libegl1) ;;
     esac
   fi
 done

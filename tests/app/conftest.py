@@ -19,18 +19,21 @@ from fastapi import FastAPI
 from app.main import create_app
 from app.settings import Settings
 
-# a small demo scene (16 train, 3 query images, 1.5 cm cloud) and a small matcher grid:
-# the session's one map builds in ~20 s on 2 cores and localizes the queries within ~2 cm
+# a small demo scene (16 train, 3 query images, 1.5 cm cloud), at most 3000 3D keypoints and a
+# small matcher grid: the session's one map builds in ~20-40 s on 2 cores and localizes the
+# queries within ~1-2 cm
 SCENE_CONFIG: dict[str, Any] = {"n_train": 16, "n_query": 3, "point_spacing": 0.015}
 BUILD_OVERRIDES: dict[str, Any] = {
-    "features3d": {"voxel_size": 0.015},
-    "matcher": {"grid_max_samples": 20000, "coarse": {"max_splits": [255], "positive_weight": [4.0]},
+    "features3d": {"voxel_size": 0.015, "max_keypoints": 3000},
+    "matcher": {"grid_max_samples": 20000,
+                "coarse": {"max_splits": [255], "positive_weight": [4.0]},
                 "fine": {"n_trees": [10], "max_splits": [1023], "positive_weight": [1.0]}},
 }
 # for jobs that only need to produce *a* map quickly (hot swap), not a good one
 QUICK_OVERRIDES: dict[str, Any] = {
-    "features3d": {"voxel_size": 0.03},
-    "matcher": {"grid_max_samples": 5000, "coarse": {"max_splits": [63], "positive_weight": [4.0]},
+    "features3d": {"voxel_size": 0.015, "max_keypoints": 1000},
+    "matcher": {"grid_max_samples": 5000,
+                "coarse": {"max_splits": [63], "positive_weight": [4.0]},
                 "fine": {"n_trees": [4], "max_splits": [255], "positive_weight": [1.0]}},
 }
 API_KEY = "test-admin-key"

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from core.scenes import load_image
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio
@@ -28,11 +30,11 @@ def png_bomb(w: int, h: int) -> bytes:
 
 @pytest.fixture
 def jpeg(demo: Demo) -> bytes:
-    return cv2.imencode(".jpg", cv2.imread(str(demo.queries[0].path)))[1].tobytes()
+    return cv2.imencode(".jpg", load_image(demo.queries[0].path))[1].tobytes()
 
 
 def _bmp(demo: Demo) -> bytes:
-    return cv2.imencode(".bmp", cv2.imread(str(demo.queries[0].path)))[1].tobytes()
+    return cv2.imencode(".bmp", load_image(demo.queries[0].path))[1].tobytes()
 
 
 async def test_image_content_errors(models: Path, demo: Demo, jpeg: bytes) -> None:
@@ -76,6 +78,16 @@ async def test_size_limits(models: Path, demo: Demo) -> None:
         assert_error(r, 413, "payload_too_large")
         # far over the limit: refused by Content-Length before the body is parsed
         r = await c.post("/localize", files=image_file(b"\x00" * (3 << 20)), data=q.form())
+        assert_error(r, 413, "payload_too_large")
+
+        async def chunked() -> AsyncIterator[bytes]:  # no Content-Length: counted as it comes
+            yield b"--b\r\nContent-Disposition: form-data; name=image; filename=q\r\n\r\n"
+            for _ in range(40):
+                yield b"\x00" * 65536
+
+        r = await c.post("/localize", content=chunked(),
+                         headers={"content-type": "multipart/form-data; boundary=b"})
+        assert "content-length" not in r.request.headers
         assert_error(r, 413, "payload_too_large")
     async with serve(models, max_image_pixels=q.width * q.height - 1) as (_, c):
         r = await c.post("/localize", files=image_file(q.data), data=q.form())

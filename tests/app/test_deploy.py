@@ -63,11 +63,11 @@ def test_entrypoint_builds_no_map_when_one_exists(tmp_path: Path, models: Path) 
                            "--log-level debug")
     empty = tmp_path / "empty"
     env["SCANLOC_MODELS_DIR"] = str(empty)
-    out = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
-                         capture_output=True, text=True, check=True).stdout.splitlines()
-    assert out[0] == f"scanloc demo-scene {empty}/.demo-scene --seed 0"
-    assert out[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset fast"
-    assert out[2].startswith("uvicorn --factory app.main:create_app")
+    lines = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
+                           capture_output=True, text=True, check=True).stdout.splitlines()
+    assert lines[0] == f"scanloc demo-scene {empty}/.demo-scene --seed 0"
+    assert lines[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset fast"
+    assert lines[2].startswith("uvicorn --factory app.main:create_app")
 
 
 def _free_port() -> int:

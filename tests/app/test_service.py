@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,7 +13,9 @@ from app.main import create_app
 from app.openapi_export import main as export_main
 from app.openapi_export import openapi_text
 from app.settings import Settings
-from tests.app.conftest import Demo, client_for, image_file, serve
+from app.state import get_state
+from core.localize import LocalizationResult
+from tests.app.conftest import Demo, client_for, image_file, make_settings, serve
 
 ROOT = Path(__file__).resolve().parents[2]
 OPENAPI = ROOT / "openapi" / "openapi.json"
@@ -94,3 +97,30 @@ def test_openapi_export_check(tmp_path: Path) -> None:
     assert export_main([str(out), "--check"]) == 0
     out.write_text("{}\n")
     assert export_main([str(out), "--check"]) == 1
+
+
+@pytest.mark.filterwarnings("ignore:Using `httpx` with `starlette.testclient`")
+def test_state_reaches_requests_through_lifespan_state(models: Path) -> None:
+    """Under a server that supports lifespan state (TestClient here, uvicorn in
+    test_deploy), routes get the state from request.state, not only from app.state."""
+    from fastapi.testclient import TestClient
+
+    app = create_app(make_settings(models))
+    with TestClient(app) as c:
+        del app.state.scanloc
+        assert c.get("/readyz").status_code == 200
+
+
+@pytest.mark.anyio
+async def test_get_state_dependency_can_be_overridden(models: Path, demo: Demo) -> None:
+    def fake(m, image, camera):  # type: ignore[no-untyped-def]
+        return LocalizationResult(False, None, 7, 0, 0, 0, 0.0, "fake localizer", {})
+
+    q = demo.queries[0]
+    app = create_app(make_settings(models))
+    async with client_for(app) as c:
+        custom = dataclasses.replace(app.state.scanloc, localize=fake)
+        app.dependency_overrides[get_state] = lambda: custom
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+    assert r.status_code == 200
+    assert r.json()["reason"] == "fake localizer" and r.json()["num_keypoints"] == 7

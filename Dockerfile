@@ -1,0 +1,37 @@
+# scanloc service image: `docker build -t scanloc . && docker run -p 8000:8000 -v scanloc-models:/data/models scanloc`
+# On first start with an empty models volume it builds the synthetic demo map (a few minutes).
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# open3d's shared libraries: libusb, OpenMP, and libGL/libEGL (linked even when headless)
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 libegl1 \
+    && rm -rf /var/lib/apt/lists/*
+
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin scanloc
+
+WORKDIR /opt/scanloc
+COPY pyproject.toml README.md ./
+COPY core ./core
+COPY app ./app
+RUN pip install . && python -c "import open3d, app.main, core.mapbuild"
+
+COPY scripts/docker-entrypoint.sh /usr/local/bin/scanloc-entrypoint
+
+ENV SCANLOC_MODELS_DIR=/data/models \
+    SCANLOC_DEFAULT_MAP=demo \
+    PORT=8000
+RUN mkdir -p /data/models && chown scanloc:scanloc /data/models
+VOLUME ["/data/models"]
+
+USER scanloc
+WORKDIR /home/scanloc
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=15m --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PORT', '8000'), timeout=4)" || exit 1
+
+ENTRYPOINT ["scanloc-entrypoint"]

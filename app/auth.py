@@ -1,0 +1,30 @@
+"""Admin authentication: the ``X-API-Key`` header against ``SCANLOC_API_KEY``.
+
+No key configured -> admin endpoints disabled (403). Missing header -> 401. Wrong key -> 403.
+Keys are compared in constant time (hmac.compare_digest).
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends
+from fastapi.security import APIKeyHeader
+
+from app.errors import ForbiddenError, UnauthorizedError
+from app.state import AppState, get_state
+
+api_key_header = APIKeyHeader(name="X-API-Key", auto_error=False,
+                              description="admin key (SCANLOC_API_KEY)")
+
+
+def require_admin(state: Annotated[AppState, Depends(get_state)],
+                  key: Annotated[str | None, Depends(api_key_header)]) -> None:
+    expected = state.settings.api_key
+    if expected is None:
+        raise ForbiddenError("admin endpoints are disabled (SCANLOC_API_KEY is not set)")
+    if not key:
+        raise UnauthorizedError("missing X-API-Key header", headers={"WWW-Authenticate": "ApiKey"})
+    if not hmac.compare_digest(key.encode(), expected.get_secret_value().encode()):
+        raise ForbiddenError("wrong API key")

@@ -1,0 +1,245 @@
+"""Map-building jobs: records in SQLite (``models_dir/.jobs.sqlite3``, survive a restart) and
+a background worker that runs ``core.mapbuild.build_map`` one job at a time (by default).
+
+A job builds into ``models_dir/<map_id>`` (build_map writes atomically: the old map stays on
+disk until the new one is complete), then loads it and swaps it into the registry. A failed
+job leaves the served map and its files untouched. Jobs that were queued or running when the
+process died are marked failed at the next startup ("interrupted by restart").
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import queue
+import shutil
+import sqlite3
+import threading
+import time
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from app.errors import ConflictError, JobNotFoundError
+from app.registry import MapRegistry
+from core.errors import ScanlocError
+
+log = logging.getLogger(__name__)
+
+ACTIVE = ("queued", "running")
+INTERRUPTED = "interrupted by restart"
+BuildFn = Callable[..., Any]  # core.mapbuild.build_map's signature
+JobState = Literal["queued", "running", "succeeded", "failed"]
+JobSource = Literal["upload", "scene_path"]
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+  id TEXT PRIMARY KEY, map_id TEXT NOT NULL, preset TEXT NOT NULL, source TEXT NOT NULL,
+  overrides TEXT, state TEXT NOT NULL, stage TEXT, fraction REAL NOT NULL DEFAULT 0,
+  error TEXT, map_version TEXT, created_at REAL NOT NULL, started_at REAL, finished_at REAL)
+"""
+_COLUMNS = ("id", "map_id", "preset", "source", "overrides", "state", "stage", "fraction",
+            "error", "map_version", "created_at", "started_at", "finished_at")
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    map_id: str
+    preset: str
+    source: JobSource
+    overrides: dict[str, Any] | None
+    state: JobState
+    stage: str | None
+    fraction: float
+    error: str | None
+    map_version: str | None
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+
+
+@dataclass(frozen=True)
+class BuildRequest:
+    map_id: str
+    preset: str
+    overrides: Mapping[str, Any] | None
+    scene_dir: Path
+    source: JobSource
+    cleanup_dir: Path | None = None  # removed when the job ends (an extracted upload)
+
+
+class JobStore:
+    """Thread-safe job records; one connection in autocommit mode behind a lock."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        try:
+            self._db = self._open()
+        except sqlite3.DatabaseError as e:
+            aside = self.path.with_name(f"{self.path.name}.corrupt-{int(time.time())}")
+            log.error("job database %s is unreadable (%s): moved to %s, starting empty",
+                      self.path, e, aside)
+            self.path.replace(aside)
+            self._db = self._open()
+
+    def _open(self) -> sqlite3.Connection:
+        db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        try:
+            db.execute(_SCHEMA)
+            db.execute("SELECT count(*) FROM jobs").fetchone()
+        except sqlite3.DatabaseError:
+            db.close()
+            raise
+        return db
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def create(self, req: BuildRequest) -> Job:
+        job_id = uuid.uuid4().hex
+        with self._lock:
+            self._db.execute(
+                "INSERT INTO jobs (id, map_id, preset, source, overrides, state, created_at) "
+                "VALUES (?, ?, ?, ?, ?, 'queued', ?)",
+                (job_id, req.map_id, req.preset, req.source,
+                 json.dumps(req.overrides) if req.overrides is not None else None, time.time()))
+        return self.get(job_id)
+
+    def get(self, job_id: str) -> Job:
+        with self._lock:
+            row = self._db.execute(
+                f"SELECT {', '.join(_COLUMNS)} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise JobNotFoundError(f"no job {job_id!r}", job_id=job_id)
+        rec = dict(zip(_COLUMNS, row, strict=True))
+        rec["overrides"] = json.loads(rec["overrides"]) if rec["overrides"] else None
+        return Job(**rec)
+
+    def update(self, job_id: str, **fields: object) -> None:
+        bad = set(fields) - set(_COLUMNS[5:])
+        if bad:
+            raise ValueError(f"not updatable: {sorted(bad)}")
+        sets = ", ".join(f"{k} = ?" for k in fields)
+        with self._lock:
+            self._db.execute(f"UPDATE jobs SET {sets} WHERE id = ?", (*fields.values(), job_id))
+
+    def active_for_map(self, map_id: str) -> str | None:
+        with self._lock:
+            row = self._db.execute(
+                "SELECT id FROM jobs WHERE map_id = ? AND state IN ('queued', 'running') "
+                "ORDER BY created_at LIMIT 1", (map_id,)).fetchone()
+        return None if row is None else str(row[0])
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            rows = self._db.execute("SELECT state, count(*) FROM jobs GROUP BY state").fetchall()
+        return {str(s): int(n) for s, n in rows}
+
+    def mark_interrupted(self) -> int:
+        """Jobs queued or running in a previous process can no longer finish: mark them failed."""
+        with self._lock:
+            cur = self._db.execute(
+                "UPDATE jobs SET state = 'failed', finished_at = ?, error = CASE state "
+                "WHEN 'running' THEN ? ELSE ? END WHERE state IN ('queued', 'running')",
+                (time.time(), INTERRUPTED, INTERRUPTED + " (before it started)"))
+            return int(cur.rowcount)
+
+
+def _default_build(*args: Any, **kwargs: Any) -> Any:
+    from core.mapbuild import build_map  # heavy (open3d, sklearn): only when a job runs
+
+    return build_map(*args, **kwargs)
+
+
+class JobManager:
+    """Runs build requests in ``workers`` daemon threads (a build cannot be interrupted; one
+    still running at shutdown is marked failed at the next startup)."""
+
+    PROGRESS_INTERVAL_S = 0.25
+
+    def __init__(self, store: JobStore, registry: MapRegistry, workers: int = 1,
+                 build: BuildFn | None = None) -> None:
+        self.store = store
+        self.registry = registry
+        self.build: BuildFn = build or _default_build
+        self._queue: queue.Queue[tuple[str, BuildRequest] | None] = queue.Queue()
+        self._threads = [threading.Thread(target=self._work, name=f"scanloc-job-{i}",
+                                          daemon=True) for i in range(workers)]
+        self._submit_lock = threading.Lock()
+
+    def start(self) -> None:
+        n = self.store.mark_interrupted()
+        if n:
+            log.warning("marked %d job(s) of a previous run failed: %s", n, INTERRUPTED)
+        for t in self._threads:
+            t.start()
+
+    def stop(self, timeout: float = 1.0) -> bool:
+        """Drop the jobs not started (their records stay queued: failed at the next start),
+        ask the workers to finish; True when none is still running a build."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self._queue.get_nowait()
+        for _ in self._threads:
+            self._queue.put(None)
+        for t in self._threads:
+            if t.is_alive():
+                t.join(timeout)
+        return not any(t.is_alive() for t in self._threads)
+
+    def ensure_idle(self, map_id: str) -> None:
+        """409 when ``map_id`` has a queued or running job."""
+        active = self.store.active_for_map(map_id)
+        if active is not None:
+            raise ConflictError(f"map {map_id!r} has a job in progress", code="job_in_progress",
+                                map_id=map_id, job_id=active)
+
+    def submit(self, req: BuildRequest) -> Job:
+        with self._submit_lock:  # one active job per map id
+            self.ensure_idle(req.map_id)
+            job = self.store.create(req)
+        self._queue.put((job.id, req))
+        log.info("job %s queued: build map %r (preset %s)", job.id, req.map_id, req.preset)
+        return job
+
+    def _work(self) -> None:
+        while (item := self._queue.get()) is not None:
+            self._run(*item)
+
+    def _run(self, job_id: str, req: BuildRequest) -> None:
+        self.store.update(job_id, state="running", started_at=time.time(), stage="starting")
+        last = 0.0
+
+        def progress(stage: str, frac: float) -> None:
+            nonlocal last
+            now = time.monotonic()
+            if now - last >= self.PROGRESS_INTERVAL_S:
+                last = now
+                self.store.update(job_id, stage=stage, fraction=float(min(max(frac, 0.0), 1.0)))
+
+        out = self.registry.models_dir / req.map_id
+        work = self.registry.models_dir / f".{req.map_id}.work"
+        try:
+            self.build(req.scene_dir, out, preset=req.preset, overrides=req.overrides,
+                       work_dir=work, progress=progress)
+            m = self.registry.load(req.map_id)
+            shutil.rmtree(work, ignore_errors=True)
+        except Exception as e:  # noqa: BLE001 - a failed build is a failed job, never a crash
+            msg = e.message if isinstance(e, ScanlocError) else f"internal error: {e!r}"
+            log.error("job %s (map %r) failed: %s", job_id, req.map_id, msg,
+                      exc_info=None if isinstance(e, ScanlocError) else e)
+            self.store.update(job_id, state="failed", error=msg, finished_at=time.time())
+        else:
+            self.store.update(job_id, state="succeeded", stage="done", fraction=1.0,
+                              map_version=m.version, finished_at=time.time())
+            log.info("job %s succeeded: map %r version %s is served", job_id, m.map_id,
+                     m.version)
+        finally:
+            if req.cleanup_dir is not None:
+                shutil.rmtree(req.cleanup_dir, ignore_errors=True)

@@ -1,0 +1,93 @@
+"""The FastAPI application factory: ``uvicorn --factory app.main:create_app``.
+
+Nothing happens at import time. ``create_app`` reads the settings (environment, once) and
+wires routes, middlewares and error handlers; the lifespan loads the maps, opens the job
+database and starts the job worker, and puts one ``AppState`` on ``app.state.scanloc``
+(yielded as lifespan state too, so it is ``request.state.scanloc`` under a server).
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio.to_thread
+from fastapi import FastAPI
+
+from app.errors import install_error_handlers
+from app.jobs import JobManager, JobStore
+from app.limiter import ConcurrencyLimiter
+from app.metrics import Metrics
+from app.middleware import BodySizeLimitMiddleware, MetricsMiddleware
+from app.registry import MapRegistry
+from app.routes import health, jobs, localize, maps
+from app.settings import MiB, Settings
+from app.state import AppState
+from core import __version__
+
+log = logging.getLogger("app")
+
+DESCRIPTION = """Localize a photo (6-DOF camera pose) directly in a dense 3D scan, after
+Nadeem et al., "Unconstrained Matching of 2D and 3D Descriptors for 6-DOF Pose Estimation".
+
+Errors always have the body `{"error": {"code", "message", "details"}}`. Admin endpoints
+(maps, jobs) need the `X-API-Key` header."""
+
+
+def configure_logging(level: str) -> None:
+    log.setLevel(level.upper())
+    if not any(getattr(h, "_scanloc", False) for h in log.handlers):
+        h = logging.StreamHandler()
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        h._scanloc = True  # type: ignore[attr-defined]
+        log.addHandler(h)
+
+
+def build_state(settings: Settings, metrics: Metrics) -> AppState:
+    """Everything the routes need; loads every map (blocking: run it off the event loop)."""
+    from core.localize import localize_image
+
+    models = settings.models_dir
+    models.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(models / ".uploads", ignore_errors=True)  # extracted uploads of dead jobs
+    registry = MapRegistry(models)
+    registry.load_all()
+    if settings.default_map not in registry:
+        log.warning("default map %r is not loaded: /readyz answers 503", settings.default_map)
+    job_manager = JobManager(JobStore(models / ".jobs.sqlite3"), registry,
+                             workers=settings.job_workers)
+    limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue,
+                                 settings.retry_after_s)
+    return AppState(settings, registry, job_manager, limiter, metrics, localize_image)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings if settings is not None else Settings()
+    configure_logging(settings.log_level)
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[dict[str, Any]]:
+        state = await anyio.to_thread.run_sync(build_state, settings, metrics)
+        app.state.scanloc = state
+        state.jobs.start()
+        log.info("scanloc ready: %d map(s) loaded from %s, default %r", len(state.registry),
+                 settings.models_dir, settings.default_map)
+        try:
+            yield {"scanloc": state}
+        finally:
+            if state.jobs.stop():
+                state.jobs.store.close()
+
+    app = FastAPI(title="scanloc", version=__version__, description=DESCRIPTION,
+                  lifespan=lifespan)
+    for r in (localize.router, maps.router, jobs.router, health.router):
+        app.include_router(r)
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimitMiddleware, limits={
+        "/localize": settings.max_image_bytes + MiB, "/maps": settings.max_upload_bytes + MiB})
+    app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: sees every request
+    return app

@@ -1,0 +1,1 @@
+"""HTTP endpoints: localize (public), maps and jobs (admin), health and metrics."""

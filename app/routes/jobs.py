@@ -1,0 +1,31 @@
+"""GET /jobs/{job_id}: state and progress of a map-building job (admin)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+
+from app.auth import require_admin
+from app.jobs import Job
+from app.routes.common import error_responses
+from app.schemas import JobInfo, JobProgress
+from app.state import AppState, get_state, iso
+
+router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
+
+
+def job_info(job: Job) -> JobInfo:
+    return JobInfo(
+        id=job.id, map_id=job.map_id, preset=job.preset, source=job.source, state=job.state,
+        progress=JobProgress(stage=job.stage, fraction=job.fraction), error=job.error,
+        map_version=job.map_version, created_at=iso(job.created_at) or "",
+        started_at=iso(job.started_at), finished_at=iso(job.finished_at))
+
+
+@router.get("/jobs/{job_id}", response_model=JobInfo,
+            responses=error_responses(401, 403, 404, 422))
+async def get_job(job_id: str, state: Annotated[AppState, Depends(get_state)]) -> JobInfo:
+    """A job's state (queued, running, succeeded, failed), progress, error and timestamps.
+    Records survive restarts; a job cut off by a restart is failed ("interrupted by restart")."""
+    return job_info(state.jobs.store.get(job_id))

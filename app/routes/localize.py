@@ -1,0 +1,104 @@
+"""POST /localize: one photo + pinhole intrinsics -> 6-DOF camera pose in a map."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING, Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, UploadFile
+
+from app.conventions import arkit_world_from_camera
+from app.errors import InvalidFieldError, PayloadTooLargeError
+from app.imaging import inspect
+from app.routes.common import checked_map_id, error_responses
+from app.schemas import CamFromWorld, LocalizeResponse, Timings
+from app.state import AppState, get_state
+from core.geometry import Camera
+from core.mapio import Map
+from core.scenes import decode_image
+
+if TYPE_CHECKING:
+    from core.localize import LocalizationResult
+
+router = APIRouter(tags=["localize"])
+
+Focal = Annotated[float, Form(gt=0, allow_inf_nan=False, description="focal length, pixels")]
+Size = Annotated[int | None, Form(gt=0, description="if given, must equal the image's")]
+
+_STAGES = ("features2d", "candidates", "matcher", "pose")
+
+
+def resolve_map(state: AppState, map_id: str | None) -> Map:
+    return state.registry.get(checked_map_id(map_id or state.settings.default_map))
+
+
+def _response(m: Map, res: LocalizationResult, timings: dict[str, float]
+              ) -> LocalizeResponse:
+    pose = res.cam_from_world if res.success else None
+    if pose is not None and not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+        pose = None  # never send NaN: report a failure instead
+    common: dict[str, Any] = {
+        "map_id": m.map_id, "map_version": m.version, "num_keypoints": res.num_keypoints,
+        "num_matches": res.num_matches, "timings_ms": Timings(**timings)}
+    if pose is None:
+        return LocalizeResponse(
+            success=False, cam_from_world=None, camera_center=None, arkit_world_from_camera=None,
+            num_inliers=0, confidence=0.0, reason=res.reason or "no valid pose", **common)
+    conf = float(res.confidence) if math.isfinite(res.confidence) else 0.0
+    return LocalizeResponse(
+        success=True, reason=None, num_inliers=res.num_inliers,
+        confidence=min(1.0, max(0.0, conf)), camera_center=pose.center.tolist(),
+        cam_from_world=CamFromWorld(quaternion_wxyz=pose.quat_wxyz.tolist(),
+                                    rotation=pose.R.tolist(), translation=pose.t.tolist()),
+        arkit_world_from_camera=arkit_world_from_camera(pose).tolist(), **common)
+
+
+@router.post("/localize", response_model=LocalizeResponse,
+             responses=error_responses(400, 404, 413, 415, 422, 503))
+async def localize(
+    state: Annotated[AppState, Depends(get_state)],
+    image: Annotated[UploadFile, File(description="the query photo, JPEG or PNG")],
+    fx: Focal, fy: Focal,
+    cx: Annotated[float, Form(allow_inf_nan=False, description="principal point x, pixels")],
+    cy: Annotated[float, Form(allow_inf_nan=False, description="principal point y, pixels")],
+    map_id: Annotated[str | None, Form(description="map to localize in (default map if "
+                                                   "omitted or empty)")] = None,
+    width: Size = None, height: Size = None,
+) -> LocalizeResponse:
+    """Localize one undistorted photo with pinhole intrinsics (pixel centres at integer
+    coordinates, OpenCV). A photo that cannot be localized gets 200 with ``success: false``
+    and a ``reason``. The pose is ``cam_from_world`` (x_cam = R x_world + t) with OpenCV camera
+    axes; ``arkit_world_from_camera`` gives the same pose in the ARKit/ARCore convention."""
+    limit = state.settings.max_image_bytes
+    data = await image.read(limit + 1)
+    if len(data) > limit:
+        raise PayloadTooLargeError(f"image is larger than the limit of {limit} bytes",
+                                   max_bytes=limit)
+    inspect(data, state.settings.max_image_pixels)
+    m = resolve_map(state, map_id)
+    t_submit = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def work() -> LocalizationResult:
+        t0 = time.perf_counter()
+        timings["queue"] = (t0 - t_submit) * 1e3
+        img = decode_image(data)
+        h, w = img.shape[:2]
+        for name, given, actual in (("width", width, w), ("height", height, h)):
+            if given is not None and given != actual:
+                raise InvalidFieldError(
+                    f"{name} {given} differs from the decoded image's {name} {actual}",
+                    field=name, given=given, actual=actual)
+        timings["decode"] = (time.perf_counter() - t0) * 1e3
+        res = state.localize(m, img, Camera(fx, fy, cx, cy, w, h))
+        timings.update({k: float(res.timings_ms.get(k, 0.0)) for k in _STAGES})
+        timings["total"] = (time.perf_counter() - t0) * 1e3
+        return res
+
+    res = await state.limiter.run(work)
+    out = _response(m, res, timings)
+    state.metrics.localizations.labels("success" if out.success else "failure").inc()
+    state.metrics.observe_stages(timings)
+    return out

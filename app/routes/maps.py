@@ -1,0 +1,210 @@
+"""Admin: build maps in the background (POST /maps), list, inspect and delete them."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import uuid
+from pathlib import Path
+from typing import Annotated, Any
+
+import anyio.to_thread
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+from starlette.datastructures import UploadFile
+
+from app.archive import Limits, extract_archive, scene_root_of
+from app.auth import require_admin
+from app.errors import (
+    ConflictError,
+    ForbiddenError,
+    PayloadTooLargeError,
+    UnsupportedMediaTypeError,
+)
+from app.jobs import BuildRequest, JobSource
+from app.routes.common import checked_map_id, error_responses
+from app.routes.jobs import job_info
+from app.schemas import CreateMapRequest, FailedMap, JobInfo, MapInfo, MapList
+from app.settings import Settings
+from app.state import AppState, get_state, iso
+from core.errors import InvalidInputError, SceneFormatError
+from core.mapio import Map
+
+router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
+State = Annotated[AppState, Depends(get_state)]
+
+_MULTIPART_SCHEMA = {
+    "type": "object", "required": ["map_id"],
+    "properties": {
+        "map_id": {"type": "string"}, "preset": {"type": "string", "enum": ["paper", "fast"]},
+        "config": {"type": "string", "description": "JSON object of config overrides"},
+        "scene_path": {"type": "string"},
+        "archive": {"type": "string", "format": "binary",
+                    "description": "tar, tar.gz/.bz2/.xz or zip of a scene directory"},
+    },
+}
+_CREATE_BODY = {"requestBody": {"required": True, "content": {
+    "application/json": {"schema": CreateMapRequest.model_json_schema()},
+    "multipart/form-data": {"schema": _MULTIPART_SCHEMA},
+}}}
+
+
+def map_info(m: Map, default_map: str) -> MapInfo:
+    meta = m.meta
+    stats: dict[str, Any] = dict(meta.get("stats") or {})
+    scene = meta.get("scene") or {}
+    stats.update({k: scene[k] for k in ("n_train_images", "n_points") if k in scene})
+    created = meta.get("created_at")
+    return MapInfo(id=m.map_id, version=m.version, preset=meta.get("preset"),
+                   n_keypoints3d=m.n_keypoints, default=m.map_id == default_map, stats=stats,
+                   created_at=iso(float(created)) if isinstance(created, int | float) else None)
+
+
+def _validation_error(e: ValidationError) -> RequestValidationError:
+    return RequestValidationError(
+        [{"loc": ("body", *err["loc"]), "msg": err["msg"], "type": err["type"]}
+         for err in e.errors()])
+
+
+def _scene_under_root(settings: Settings, scene_path: str) -> Path:
+    if settings.scene_root is None:
+        raise ForbiddenError("scene_path is disabled on this server (SCANLOC_SCENE_ROOT is "
+                             "not set): upload an archive instead", code="scene_path_disabled")
+    root = settings.scene_root.resolve()
+    p = (root / scene_path).resolve()
+    if not p.is_relative_to(root):
+        raise InvalidInputError("scene_path must lie under the server's scene root",
+                                field="scene_path")
+    if not p.is_dir():
+        raise InvalidInputError(f"scene_path {scene_path!r} is not a directory",
+                                field="scene_path")
+    return p
+
+
+def _check_scene(scene_dir: Path) -> None:
+    from core.scenes import read_scene
+
+    if not read_scene(scene_dir).split("train"):
+        raise SceneFormatError("the scene has no images in the 'train' split")
+
+
+def _unpack(upload: UploadFile, dest: Path, settings: Settings) -> Path:
+    try:
+        extract_archive(upload.file, dest, Limits(settings.max_unpacked_bytes,
+                                                  settings.max_archive_files))
+        scene = scene_root_of(dest)
+        _check_scene(scene)
+        return scene
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
+
+
+async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | None) -> JobInfo:
+    try:
+        req = CreateMapRequest.model_validate(raw)
+    except ValidationError as e:
+        raise _validation_error(e) from e
+    map_id = checked_map_id(req.map_id)
+    from core.presets import build_config  # heavy-ish (stage modules): on first use only
+
+    build_config(req.preset, req.config)  # unknown preset keys -> 400 now, not a failed job
+    if (upload is None) == (req.scene_path is None):
+        raise InvalidInputError("give exactly one of an `archive` upload or `scene_path`",
+                                fields=["archive", "scene_path"])
+    state.jobs.ensure_idle(map_id)  # before unpacking; submit() checks again, atomically
+    settings = state.settings
+    cleanup: Path | None = None
+    source: JobSource
+    if upload is not None:
+        if upload.size is not None and upload.size > settings.max_upload_bytes:
+            raise PayloadTooLargeError(f"archive is larger than {settings.max_upload_bytes} bytes",
+                                       max_bytes=settings.max_upload_bytes)
+        cleanup = settings.models_dir / ".uploads" / uuid.uuid4().hex
+        scene = await anyio.to_thread.run_sync(_unpack, upload, cleanup, settings)
+        source = "upload"
+    else:
+        assert req.scene_path is not None
+        scene = _scene_under_root(settings, req.scene_path)
+        await anyio.to_thread.run_sync(_check_scene, scene)
+        source = "scene_path"
+    job = state.jobs.submit(BuildRequest(map_id, req.preset, req.config, scene, source, cleanup))
+    return job_info(job)
+
+
+@router.post("/maps", status_code=202, response_model=JobInfo, openapi_extra=_CREATE_BODY,
+             responses=error_responses(400, 401, 403, 409, 413, 415, 422))
+async def create_map(request: Request, response: Response, state: State) -> JobInfo:
+    """Start building map ``map_id`` from a scene (SCENE_FORMAT: cloud.ply, cameras.json,
+    images/) in the background: 202 with the job (poll GET /jobs/{id}). The scene comes as an
+    uploaded ``archive`` (multipart) or as ``scene_path`` under the server's scene root (JSON
+    or multipart). When the job succeeds the map is served at once (an existing map of that
+    id is replaced atomically); when it fails, the map served before stays."""
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype == "application/json":
+        try:
+            raw = await request.json()
+        except ValueError as e:
+            raise InvalidInputError(f"request body is not valid JSON: {e}") from e
+        if not isinstance(raw, dict):
+            raise InvalidInputError("request body must be a JSON object")
+        info = await _submit(state, raw, None)
+    elif ctype in ("multipart/form-data", "application/x-www-form-urlencoded"):
+        async with request.form(max_files=1, max_fields=16) as form:
+            fields: dict[str, Any] = {}
+            upload = None
+            for k, v in form.multi_items():
+                if isinstance(v, UploadFile) and k == "archive":
+                    upload = v
+                elif isinstance(v, UploadFile):
+                    raise InvalidInputError(f"unexpected file field {k!r}", field=k)
+                else:
+                    fields[k] = v
+            if "archive" in fields:
+                raise InvalidInputError("archive must be a file upload (curl -F archive=@FILE)",
+                                        field="archive")
+            if fields.get("config"):
+                try:
+                    fields["config"] = json.loads(fields["config"])
+                except ValueError as e:
+                    raise InvalidInputError(f"config is not valid JSON: {e}",
+                                            field="config") from e
+            else:
+                fields.pop("config", None)
+            info = await _submit(state, fields, upload)
+    else:
+        raise UnsupportedMediaTypeError(
+            "POST /maps takes application/json or multipart/form-data (or a urlencoded form)")
+    response.headers["Location"] = f"/jobs/{info.id}"
+    return info
+
+
+@router.get("/maps", response_model=MapList, responses=error_responses(401, 403))
+async def list_maps(state: State) -> MapList:
+    """Every loaded map, and the map directories that failed to load (with the reason)."""
+    default = state.settings.default_map
+    maps = [map_info(m, default) for _, m in sorted(state.registry.snapshot().items())]
+    failed = [FailedMap(id=k, reason=v) for k, v in sorted(state.registry.failed.items())]
+    return MapList(default_map=default, maps=maps, failed=failed)
+
+
+@router.get("/maps/{map_id}", response_model=MapInfo,
+            responses=error_responses(400, 401, 403, 404, 422))
+async def get_map(map_id: str, state: State) -> MapInfo:
+    return map_info(state.registry.get(checked_map_id(map_id)), state.settings.default_map)
+
+
+@router.delete("/maps/{map_id}", status_code=204, response_class=Response,
+               responses=error_responses(400, 401, 403, 404, 409, 422))
+async def delete_map(map_id: str, state: State, force: bool = False) -> Response:
+    """Stop serving a map and delete its files. The default map is only deleted with
+    ``force=true`` (readiness then fails until a map of that id is built again); a map with a
+    job in progress cannot be deleted (409)."""
+    map_id = checked_map_id(map_id)
+    if map_id == state.settings.default_map and not force:
+        raise ConflictError(f"{map_id!r} is the default map: pass force=true to delete it",
+                            code="default_map", map_id=map_id)
+    state.jobs.ensure_idle(map_id)
+    await anyio.to_thread.run_sync(state.registry.delete, map_id)
+    return Response(status_code=204)

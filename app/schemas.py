@@ -1,0 +1,118 @@
+"""Response and request models (they are the OpenAPI contract: openapi/openapi.json)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.jobs import JobSource, JobState
+
+Vec3 = list[float]
+Mat = list[list[float]]
+
+
+class CamFromWorld(BaseModel):
+    """x_cam = rotation @ x_world + translation; OpenCV camera axes (x right, y down, z fwd)."""
+
+    quaternion_wxyz: list[float] = Field(description="unit quaternion (w, x, y, z) of rotation")
+    rotation: Mat = Field(description="3x3, row-major")
+    translation: Vec3 = Field(description="metres")
+
+
+class Timings(BaseModel):
+    """Milliseconds per stage; 0 for a stage that did not run (e.g. candidates in the paper
+    preset, pose after too few matches). ``queue`` is the wait for a free worker, ``total``
+    the wall time from the start of decoding to the end of pose estimation."""
+
+    queue: float = 0.0
+    decode: float = 0.0
+    features2d: float = 0.0
+    candidates: float = 0.0
+    matcher: float = 0.0
+    pose: float = 0.0
+    total: float = 0.0
+
+
+class LocalizeResponse(BaseModel):
+    map_id: str
+    map_version: str
+    success: bool
+    cam_from_world: CamFromWorld | None = Field(description="null when success is false")
+    camera_center: Vec3 | None = Field(description="camera centre in the map frame, metres")
+    arkit_world_from_camera: Mat | None = Field(
+        description="4x4 world_from_camera in the ARKit/ARCore camera convention (x right, "
+                    "y up, camera looking along -z), world = the map's frame, metres. "
+                    "Row-major nested list T[row][col] acting on column vectors; translation "
+                    "in T[0..2][3]. ARKit simd_float4x4 / OpenGL float[16] are column-major: "
+                    "use its transpose.")
+    num_keypoints: int = Field(description="SIFT keypoints in the query")
+    num_matches: int = Field(description="2D-3D matches kept (p > 0.5, two-way best)")
+    num_inliers: int = Field(description="matches consistent with the pose")
+    confidence: float = Field(ge=0.0, le=1.0, description="heuristic pose confidence")
+    reason: str | None = Field(description="why localization failed (null on success)")
+    timings_ms: Timings
+
+
+class MapInfo(BaseModel):
+    id: str
+    version: str
+    preset: str | None
+    n_keypoints3d: int
+    created_at: str | None = Field(description="ISO 8601, UTC")
+    default: bool = Field(description="the map used when a query names none")
+    stats: dict[str, Any]
+
+
+class FailedMap(BaseModel):
+    id: str
+    reason: str
+
+
+class MapList(BaseModel):
+    default_map: str
+    maps: list[MapInfo]
+    failed: list[FailedMap] = Field(description="map directories that could not be loaded")
+
+
+class JobProgress(BaseModel):
+    stage: str | None
+    fraction: float = Field(ge=0.0, le=1.0)
+
+
+class JobInfo(BaseModel):
+    id: str
+    map_id: str
+    preset: str
+    source: JobSource
+    state: JobState
+    progress: JobProgress
+    error: str | None
+    map_version: str | None = Field(description="version of the map built (on success)")
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+
+
+class CreateMapRequest(BaseModel):
+    """POST /maps as JSON (scene_path) or multipart form (archive upload or scene_path)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    map_id: str = Field(description="[a-z0-9][a-z0-9_-]{0,63}; an existing map is replaced")
+    preset: Literal["paper", "fast"] = "fast"
+    config: dict[str, Any] | None = Field(
+        None, description="config overrides merged over the preset (unknown keys are refused)")
+    scene_path: str | None = Field(
+        None, description="server-side scene directory under SCANLOC_SCENE_ROOT (relative "
+                          "paths are taken from that root); or upload `archive` instead")
+
+
+class Health(BaseModel):
+    status: str
+
+
+class Ready(BaseModel):
+    status: str
+    default_map: str
+    maps_loaded: int

@@ -1,0 +1,56 @@
+"""Service configuration from ``SCANLOC_*`` environment variables (read once, in create_app)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from core.mapio import MAP_ID_RE
+
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Every field can be set as ``SCANLOC_<NAME>`` (e.g. ``SCANLOC_API_KEY``)."""
+
+    model_config = SettingsConfigDict(env_prefix="SCANLOC_", extra="ignore")
+
+    models_dir: Path = Field(default=Path("models"), description="one sub-directory per map")
+    default_map: str = Field(default="demo", description="map used when a query names none")
+    api_key: SecretStr | None = Field(
+        default=None, description="key of the admin endpoints (X-API-Key); unset = disabled")
+    max_image_bytes: int = Field(default=10 * MiB, gt=0, description="largest query upload")
+    max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="largest width*height")
+    max_concurrency: int = Field(default=2, ge=1, description="localizations running at once")
+    max_queue: int = Field(default=4, ge=0, description="localizations waiting before 503")
+    retry_after_s: int = Field(default=1, ge=0, description="Retry-After seconds of a 503")
+    scene_root: Path | None = Field(
+        default=None, description="root that POST /maps scene_path must lie under; unset = off")
+    job_workers: int = Field(default=1, ge=1, description="map builds running at once")
+    max_upload_bytes: int = Field(default=2048 * MiB, gt=0, description="largest scene archive")
+    max_unpacked_bytes: int = Field(
+        default=8192 * MiB, gt=0, description="largest total size of an archive's files")
+    max_archive_files: int = Field(default=100_000, gt=0, description="most archive entries")
+    log_level: str = Field(default="info", description="level of the 'app' loggers")
+
+    @field_validator("default_map")
+    @classmethod
+    def _map_id(cls, v: str) -> str:
+        if not MAP_ID_RE.match(v):
+            raise ValueError("default_map must be a map id ([a-z0-9][a-z0-9_-]{0,63})")
+        return v
+
+    @field_validator("api_key")
+    @classmethod
+    def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
+        return v if v is not None and v.get_secret_value() else None
+
+    @field_validator("log_level")
+    @classmethod
+    def _level(cls, v: str) -> str:
+        v = v.upper()
+        if v not in ("CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG"):
+            raise ValueError("log_level must be one of debug, info, warning, error, critical")
+        return v

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# Container start: build the demo map when the models volume holds no map yet, then serve.
+# Extra arguments go to uvicorn (e.g. --log-level debug). Run ONE server process per models
+# dir: the job worker and its SQLite records are per process.
+set -euo pipefail
+models="${SCANLOC_MODELS_DIR:-/data/models}"
+default_map="${SCANLOC_DEFAULT_MAP:-demo}"
+port="${PORT:-8000}"
+mkdir -p "$models"
+if ! compgen -G "$models/*/map.json" >/dev/null; then
+  echo "scanloc: no map in $models: building the demo map '$default_map' (first start only)" >&2
+  scene="$models/.demo-scene"
+  if [ ! -f "$scene/cameras.json" ]; then
+    scanloc demo-scene "$scene" --seed 0
+  fi
+  scanloc build-map "$scene" --out "$models/$default_map" --preset fast
+fi
+exec uvicorn --factory app.main:create_app --host 0.0.0.0 --port "$port" "$@"

@@ -1,0 +1,78 @@
+"""JobManager with a fake build: one job at a time, progress, failure, stop and restart."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from app.errors import ConflictError
+from app.jobs import BuildRequest, JobManager, JobStore
+from app.registry import MapRegistry
+from core.errors import SceneFormatError
+
+
+def wait_for(cond, timeout: float = 10.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+def test_one_job_at_a_time_progress_failure_and_restart(tmp_path: Path) -> None:
+    started: list[str] = []
+    release = threading.Event()
+
+    def build(scene, out, **kw):  # type: ignore[no-untyped-def]
+        started.append(out.name)
+        kw["progress"]("features3d: detecting", 0.4)
+        release.wait(10)
+        raise SceneFormatError("fake failure")
+
+    store = JobStore(tmp_path / ".jobs.sqlite3")
+    mgr = JobManager(store, MapRegistry(tmp_path), workers=1, build=build)
+    mgr.start()
+    a = mgr.submit(BuildRequest("a", "fast", None, tmp_path, "scene_path"))
+    b = mgr.submit(BuildRequest("b", "fast", None, tmp_path, "scene_path"))
+    wait_for(lambda: store.get(a.id).stage == "features3d: detecting")
+    ja = store.get(a.id)
+    assert ja.state == "running" and ja.fraction == pytest.approx(0.4) and ja.started_at
+    assert store.get(b.id).state == "queued" and started == ["a"]
+    with pytest.raises(ConflictError):
+        mgr.submit(BuildRequest("a", "fast", None, tmp_path, "upload"))
+    assert store.counts() == {"running": 1, "queued": 1}
+    assert mgr.stop(timeout=0.05) is False  # 'a' is still building; 'b' is dropped
+    release.set()
+    wait_for(lambda: store.get(a.id).state == "failed")
+    assert store.get(a.id).error == "fake failure" and store.get(a.id).finished_at
+    time.sleep(0.1)
+    assert started == ["a"] and store.get(b.id).state == "queued"
+    store.close()
+
+    store2 = JobStore(tmp_path / ".jobs.sqlite3")  # the next process
+    mgr2 = JobManager(store2, MapRegistry(tmp_path), build=build)
+    mgr2.start()
+    jb = store2.get(b.id)
+    assert jb.state == "failed" and jb.error == "interrupted by restart (before it started)"
+    assert store2.get(a.id).error == "fake failure"  # finished jobs are left alone
+    assert mgr2.stop() is True
+    store2.close()
+
+
+def test_unexpected_build_error_fails_the_job(tmp_path: Path) -> None:
+    def build(scene, out, **kw):  # type: ignore[no-untyped-def]
+        raise ZeroDivisionError("oops")
+
+    store = JobStore(tmp_path / ".jobs.sqlite3")
+    mgr = JobManager(store, MapRegistry(tmp_path), build=build)
+    mgr.start()
+    cleanup = tmp_path / "upload"
+    cleanup.mkdir()
+    job = mgr.submit(BuildRequest("a", "fast", None, tmp_path, "upload", cleanup))
+    wait_for(lambda: store.get(job.id).state == "failed")
+    assert "ZeroDivisionError" in (store.get(job.id).error or "")
+    wait_for(lambda: not cleanup.exists())
+    assert mgr.stop() is True
+    store.close()

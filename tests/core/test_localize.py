@@ -1,0 +1,73 @@
+"""End to end on a small synthetic scene: build a map, localize the held-out queries."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.errors import InvalidInputError
+from core.evaluate import evaluate
+from core.geometry import Camera
+from core.localize import localize_image
+from core.mapbuild import build_map
+from core.mapio import load_map
+from core.synthetic import make_demo_scene
+
+SMALL_SCENE = {"n_train": 24, "n_query": 4, "point_spacing": 0.012}
+SMALL_MATCHER = {"matcher": {
+    "grid_max_samples": 20000,
+    "coarse": {"max_splits": [255], "positive_weight": [4.0]},
+    "fine": {"n_trees": [12], "max_splits": [2047], "positive_weight": [1.0, 2.0]},
+}}
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("e2e")
+    make_demo_scene(root / "scene", seed=3, config=SMALL_SCENE)
+    build_map(root / "scene", root / "maps" / "small", preset="fast", overrides=SMALL_MATCHER)
+    return root / "scene", root / "maps" / "small"
+
+
+def test_fast_preset_localizes_all_queries(small_map):
+    scene, map_dir = small_map
+    res = evaluate(load_map(map_dir), scene)
+    s = res["summary"]
+    assert s["localized_fraction"] == 1.0
+    assert s["median_position_m"] < 0.02
+    assert s["median_rotation_deg"] < 0.5
+    assert all(q["num_inliers"] >= 12 and 0.0 < q["confidence"] <= 1.0 for q in res["queries"])
+
+
+def test_paper_mode_exhaustive_matching_localizes(small_map):
+    scene, map_dir = small_map
+    # the same map queried the paper's way: every (2D, 3D) pair through both stages
+    res = evaluate(load_map(map_dir), scene, overrides={"candidates": {"enabled": False}})
+    assert res["summary"]["localized_fraction"] >= 0.75
+    assert res["summary"]["median_position_m"] < 0.05
+
+
+def test_textureless_image_fails_cleanly(small_map):
+    _, map_dir = small_map
+    m = load_map(map_dir)
+    grey = np.full((480, 640, 3), 128, np.uint8)
+    res = localize_image(m, grey, Camera(525, 525, 319.5, 239.5, 640, 480))
+    assert not res.success and res.cam_from_world is None and res.reason
+
+
+def test_camera_size_mismatch_is_an_input_error(small_map):
+    _, map_dir = small_map
+    with pytest.raises(InvalidInputError):
+        localize_image(load_map(map_dir), np.zeros((100, 100, 3), np.uint8),
+                       Camera(525, 525, 319.5, 239.5, 640, 480))
+
+
+def test_build_resumes_from_stage_outputs(small_map, tmp_path):
+    scene, map_dir = small_map
+    work = map_dir.parent / ".small.work"
+    assert (work / "features3d.npz").is_file() and any((work / "pairs").iterdir())
+    mtime = (work / "features3d.npz").stat().st_mtime_ns
+    rep = build_map(scene, tmp_path / "again", preset="fast", overrides=SMALL_MATCHER,
+                    work_dir=work)
+    assert (work / "features3d.npz").stat().st_mtime_ns == mtime  # reused, not recomputed
+    assert rep.n_keypoints3d == load_map(map_dir).n_keypoints
