@@ -12,6 +12,7 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -107,22 +108,30 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
     # 2. per training image: SIFT, back ray tracing, DBF, one-to-one pairing
     t0 = time.perf_counter()
     kp_pairs = _hash(k3, cfg["features2d"], cfg["trainingset"])
-    descs, kp3s, imgs = [], [], []
-    for i, im in enumerate(train):
-        say("training pairs", 0.3 + 0.4 * i / len(train))
+    cloud_xyz = cloud.xyz
+
+    def image_pairs(i: int) -> dict[str, np.ndarray]:
+        im = train[i]
         path = work / "pairs" / f"{i:06d}.npz"
         key = _hash(kp_pairs, im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
                     im.cam_from_world.t.tolist())
         got = _cached(path, key)
         if got is None:
             f2d = extract_2d(load_image(im.path), cfg["features2d"])
-            pr = pairs_for_image(im.camera, im.cam_from_world, cloud.xyz, kp_xyz,
+            pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz,
                                  f2d.keypoints, cfg["trainingset"])
             got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
             _store(path, key, got)
-        descs.append(got["desc2d"])
-        kp3s.append(got["kp3d"])
-        imgs.append(np.full(len(got["kp3d"]), i, np.int64))
+        return got
+
+    descs, kp3s, imgs = [], [], []
+    # SIFT and the z-buffer release the GIL for most of their time: two threads suffice
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        for i, got in enumerate(pool.map(image_pairs, range(len(train)))):
+            say("training pairs", 0.3 + 0.4 * i / len(train))
+            descs.append(got["desc2d"])
+            kp3s.append(got["kp3d"])
+            imgs.append(np.full(len(got["kp3d"]), i, np.int64))
     pos_desc2d = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
     pos_kp3d = np.concatenate(kp3s).astype(np.int64)
     pos_image = np.concatenate(imgs)
@@ -132,7 +141,6 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
     neg_pos, neg_kp3d = sample_negatives(pos_kp3d, pos_desc2d, kp_xyz, desc3d, cfg["trainingset"])
     ts = TrainingSet(pos_desc2d, pos_kp3d, pos_image, neg_pos, neg_kp3d)
     times["trainingset"] = time.perf_counter() - t0
-    del cloud
 
     # 3. Descriptor-Matcher
     t0 = time.perf_counter()

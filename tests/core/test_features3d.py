@@ -183,13 +183,13 @@ def test_harris3d_fires_on_box_corners_only() -> None:
 def test_curvature_channel_sees_geometry_that_intensity_misses() -> None:
     xyz, rgb, _ = blob_plane(size=0.4, uniform_from=0.0)  # flat grey
     r2 = (xyz[:, 0] - 0.2) ** 2 + (xyz[:, 1] - 0.2) ** 2
-    xyz[:, 2] += 0.02 * np.exp(-r2 / (2 * 0.02 ** 2))  # a bump
+    xyz[:, 2] += 0.04 * np.exp(-r2 / (2 * 0.025 ** 2))  # a bump
     assert len(f3.detect_keypoints(xyz, rgb, CFG)[0]) == 0
-    cfg = {**CFG, "sift3d": {"min_scale": 0.01, "channel": "curvature",
+    cfg = {**CFG, "sift3d": {"min_scale": 0.005, "channel": "curvature",
                              "min_contrast_curvature": 0.001}}
     kp, _, _ = f3.detect_keypoints(xyz, rgb, cfg)
-    assert len(kp) > 0
-    assert np.min(np.hypot(kp[:, 0] - 0.2, kp[:, 1] - 0.2)) < 0.02
+    r = np.hypot(kp[:, 0] - 0.2, kp[:, 1] - 0.2)
+    assert len(kp) > 0 and r.min() < 0.015 and r.max() < 0.08
 
 
 def test_extract_3d_output_and_progress() -> None:

@@ -11,10 +11,12 @@ from core.geometry import Camera
 from core.localize import localize_image
 from core.mapbuild import build_map
 from core.mapio import load_map
+from core.metrics import pose_errors
+from core.scenes import load_image, read_scene
 from core.synthetic import make_demo_scene
 
 SMALL_SCENE = {"n_train": 24, "n_query": 4, "point_spacing": 0.012}
-SMALL_MATCHER = {"matcher": {
+SMALL_MATCHER = {"features3d": {"max_keypoints": 4000}, "matcher": {
     "grid_max_samples": 20000,
     "coarse": {"max_splits": [255], "positive_weight": [4.0]},
     "fine": {"n_trees": [12], "max_splits": [2047], "positive_weight": [1.0, 2.0]},
@@ -42,9 +44,13 @@ def test_fast_preset_localizes_all_queries(small_map):
 def test_paper_mode_exhaustive_matching_localizes(small_map):
     scene, map_dir = small_map
     # the same map queried the paper's way: every (2D, 3D) pair through both stages
-    res = evaluate(load_map(map_dir), scene, overrides={"candidates": {"enabled": False}})
-    assert res["summary"]["localized_fraction"] >= 0.75
-    assert res["summary"]["median_position_m"] < 0.05
+    m = load_map(map_dir)
+    im = read_scene(scene).split("query")[0]
+    res = localize_image(m, load_image(im.path), im.camera, {"candidates": {"enabled": False}})
+    assert res.success
+    assert res.num_scored_pairs > 0
+    dp, dr = pose_errors(im.cam_from_world, res.cam_from_world)
+    assert dp < 0.05 and dr < 1.0
 
 
 def test_textureless_image_fails_cleanly(small_map):

@@ -79,3 +79,16 @@ def test_two_way_best_is_mutual():
 def test_train_rejects_one_class():
     with pytest.raises(InvalidInputError):
         train_matcher(np.zeros((10, 160), np.float32), np.ones(10), 128, SMALL)
+
+
+def test_paper_mode_match_all_equals_brute_force(trained):
+    m, c3, d2, rng = trained
+    Aq = d2(rng.integers(0, len(c3), 30))
+    i2, i3, p, _ = m.match_all(Aq, c3)
+    XX = np.hstack([np.repeat(Aq, len(c3), 0), np.tile(c3, (30, 1))])
+    coarse = m.coarse.predict_proba(XX) > 0.5
+    fine = m.fine.predict_proba(XX)
+    brute = np.flatnonzero(coarse & (fine > 0.5))
+    assert np.array_equal(np.sort(i2 * len(c3) + i3), brute)
+    order = np.argsort(i2 * len(c3) + i3)
+    assert np.allclose(p[order], fine[brute])
