@@ -31,7 +31,8 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
     from core.importers.sevenscenes import import_7scenes, parse_slice
 
     rep = import_7scenes(Path(a.src), Path(a.scene), parse_slice(a.train), parse_slice(a.query),
-                         voxel_size=a.voxel_size, progress=_progress)
+                         voxel_size=a.voxel_size, color_baseline=a.color_baseline,
+                         progress=_progress)
     print(json.dumps(rep.__dict__, default=str))
     return 0
 
@@ -48,7 +49,8 @@ def cmd_build_map(a: argparse.Namespace) -> int:
     from core.mapbuild import build_map
 
     overrides = json.loads(a.config) if a.config else None
-    rep = build_map(a.scene, a.out, preset=a.preset, overrides=overrides, progress=_progress)
+    rep = build_map(a.scene, a.out, preset=a.preset, overrides=overrides, work_dir=a.work_dir,
+                    progress=_progress)
     print(json.dumps(rep.__dict__, default=str))
     return 0
 
@@ -93,6 +95,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--train", required=True, help="frame slice A:B:STEP")
     s.add_argument("--query", required=True, help="frame slice C:D:STEP")
     s.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
+    s.add_argument("--color-baseline", action="store_true",
+                   help="model the IR-RGB baseline: write the shifted colour-camera pose")
     s.set_defaults(fn=cmd_import_7scenes)
     s = sub.add_parser("demo-scene", help="write the synthetic demo scene")
     s.add_argument("scene")
@@ -103,6 +107,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="map directory (its name is the map id)")
     s.add_argument("--preset", default="paper", help="paper | fast")
     s.add_argument("--config", help="JSON overrides, e.g. '{\"pose\": {\"threshold_px\": 6}}'")
+    s.add_argument("--work-dir", help="stage outputs (default: .NAME.work beside the map); "
+                   "maps built from one scene can share it")
     s.set_defaults(fn=cmd_build_map)
     s = sub.add_parser("localize", help="localize one image; prints one JSON pose")
     s.add_argument("map_dir")

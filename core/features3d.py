@@ -2,19 +2,24 @@
 
 Follows PCL's SIFTKeypoint, HarrisKeypoint3D, IntensityGradientEstimation and
 RIFTEstimation, as used by Nadeem et al. All lengths are metres in the cloud's world frame.
+Pipeline (``extract_3d``): voxel averaging -> intensity 0.299 R + 0.587 G + 0.114 B in
+[0, 1] -> PCA normals (unoriented: only tangent planes are used) and curvature ->
+keypoints -> RIFT.
 
-Pipeline (``extract_3d``): voxel-downsample -> per-point intensity (0.299 R + 0.587 G +
-0.114 B, in [0, 1]), PCA normals and curvature -> keypoints -> RIFT descriptors.
+3D-SIFT: PCL's scale space (Gaussian-weighted neighbourhood averages of a per-point scalar,
+sigma = min_scale * 2^(octave + (s - 1) / n), DoG of adjacent levels, extrema over space
+and adjacent scales above a contrast) computed on dense voxel grids: octave o averages
+the cloud into cells of h = max(voxel_size, min_scale / 2) * 2^o, splats them
+trilinearly, blurs with cascaded separable Gaussians (exactly tiled into blocks) and reads
+back (no per-point loops; cost ~ occupied volume). Two tests that PCL lacks drop what image
+SIFT would not report: Lowe's edge test, and extrema at cloud borders and holes, where the
+normalised average makes spurious DoG extrema (~80 % of the raw extrema of a real 7-Scenes
+kitchen cloud). Keypoints are snapped to the nearest cloud point; near-duplicates (octaves,
+channels) within 1.5 voxels are merged.
 
-3D-SIFT evaluates the Gaussian scale space as PCL does (normalised Gaussian-weighted
-average of a per-point scalar) but on a voxel grid: each octave's cells (size
-max(voxel_size, sigma_octave / 2)) hold summed values and point counts, which are blurred
-with separable Gaussians (cascaded, truncated at 3 sigma) and divided. That is PCL's
-estimator with positions quantised to cell centres, at a fraction of the cost of
-neighbourhood sums. The default channel is intensity: keypoints then sit on colour-texture
-blobs and corners, which is what image SIFT finds (curvature keypoints, PCL's default for
-clouds without colour, land on geometry that image SIFT largely ignores).
-Normals are unoriented (sign arbitrary): every use here depends only on the tangent plane.
+The default channel is intensity. On the fused redkitchen cloud (1.05 M points) intensity
+keypoints fall within 5 px of an image SIFT keypoint 1.6x as often as random cloud points
+do; curvature keypoints (PCL's choice for clouds without colour) only 1.1x, "both" 1.3x.
 """
 
 from __future__ import annotations
@@ -35,13 +40,16 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "voxel_size": 0.01,          # m; input is voxel-averaged to this before everything
     "normal_radius": 0.03,       # m; PCA radius for normals/curvature (<= 30 nearest points)
     "sift3d": {
-        "min_scale": 0.01,       # m; sigma of the first detected scale (octave 0)
+        "min_scale": 0.01,       # m; sigma of the first detected scale (>= voxel_size)
         "n_octaves": 3,          # octave o has base sigma min_scale * 2**o
         "n_scales_per_octave": 3,
         "min_contrast": 0.005,   # min |DoG| of intensity (intensity in [0, 1])
         "min_contrast_curvature": 0.005,  # min |DoG| of surface variation (in [0, 1/3])
         "edge_ratio": 10.0,      # max principal-curvature ratio of the DoG (as Lowe); 0 = off
-        "max_border_offset": 0.6,  # reject if the local weighted centroid is > this * sigma off
+        "max_border_offset": 0.8,  # drop extrema whose Gaussian-weighted neighbourhood centroid
+                                   # is > this * sigma off in the tangent plane: a straight
+                                   # border gives 0.72, a corner 1.0; 0.5 also drops points
+                                   # less than ~sigma / 2 inside a border; >= 2 = off
         "channel": "intensity",  # "intensity", "curvature" or "both" (union)
     },
     "harris3d": {
@@ -143,14 +151,14 @@ def _check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
     return pts, col
 
 
-def _cells(xyz: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Voxel cells of size h: (inverse (N,), ijk (M, 3) int64 sorted, counts (M,))."""
+def _cells(xyz: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel cells of size h: cell of each point (N,) in 0..M-1, and counts (M,)."""
     q = np.floor(xyz / h).astype(np.int64)
     q -= q.min(axis=0)
     dims = q.max(axis=0) + 1
     flat = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    uniq, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
-    return inv.ravel(), np.stack(np.unravel_index(uniq, tuple(dims)), axis=1), cnt
+    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    return inv.ravel(), cnt
 
 
 def _cell_sums(inv: np.ndarray, m: int, values: np.ndarray) -> np.ndarray:
@@ -160,7 +168,7 @@ def _cell_sums(inv: np.ndarray, m: int, values: np.ndarray) -> np.ndarray:
 
 def _voxelize(xyz: np.ndarray, rgb: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
     """Voxel centroids (M, 3) and their mean intensity (M,) in [0, 1]."""
-    inv, _, cnt = _cells(xyz, h)
+    inv, cnt = _cells(xyz, h)
     inten = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
     sums = _cell_sums(inv, cnt.size, np.column_stack([xyz, inten])) / cnt[:, None]
     return sums[:, :3], sums[:, 3]
@@ -229,8 +237,9 @@ def _smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
     var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
     steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
     reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
-    base = np.floor(pos - pos.min(axis=0)).astype(np.int64)
-    frac, vals = pos - pos.min(axis=0) - base, np.column_stack([counts, sums])
+    pos = pos - pos.min(axis=0)
+    base = np.floor(pos).astype(np.int64)
+    frac, vals = pos - base, np.column_stack([counts, sums])
     corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
 
     def taps(idx: np.ndarray, origin: np.ndarray, shape: tuple[int, ...]
@@ -312,11 +321,11 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
     """3D-SIFT: (positions (K, 3), scale (K,), |DoG| (K,), |DoG| / threshold (K,))."""
     n = int(sc["n_scales_per_octave"])
     vals = np.column_stack([v for v, _ in channels])
+    first = max(float(sc["min_scale"]), voxel)  # finer scales than the voxels mean nothing
     found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for o in range(int(sc["n_octaves"])):
-        base = float(sc["min_scale"]) * 2.0 ** o
-        h = max(voxel, float(sc["min_scale"]) / 2.0) * 2.0 ** o
-        inv, _, cnt = _cells(xyz, h)
+        base, h = first * 2.0 ** o, max(voxel, first / 2.0) * 2.0 ** o
+        inv, cnt = _cells(xyz, h)
         if cnt.size < 25:  # as PCL: stop when the octave has too few points
             break
         ctr = _cell_sums(inv, cnt.size, xyz) / cnt[:, None]
@@ -366,6 +375,7 @@ def _local_max(xyz: np.ndarray, score: np.ndarray, radius: float) -> np.ndarray:
 
 def _detect(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
             cfg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keypoints of a voxelised cloud: (xyz (K, 3), scale (K,), response (K,)), best first."""
     vox = float(cfg["voxel_size"])
     if cfg["detector"] == "harris3d":
         hc = cfg["harris3d"]
@@ -505,11 +515,11 @@ def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | Non
     pts, col = _check_cloud(xyz, rgb)
     say("voxel downsampling", 0.0)
     vx, inten = _voxelize(pts, col, float(cfg["voxel_size"]))
-    say("normals", 0.05)
+    say("normals", 0.02)
     normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
-    say(f"{cfg['detector']} keypoints", 0.15)
+    say(f"{cfg['detector']} keypoints", 0.12)
     kxyz, scale, resp = _detect(vx, inten, normals, curv, cfg)
-    say("rift descriptors", 0.6)
+    say("rift descriptors", 0.75)
     desc = describe_rift(vx, inten, normals, kxyz, cfg)
     say("done", 1.0)
     return Keypoints3D(kxyz, desc, scale, resp)

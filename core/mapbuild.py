@@ -107,7 +107,8 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
 
     # 2. per training image: SIFT, back ray tracing, DBF, one-to-one pairing
     t0 = time.perf_counter()
-    kp_pairs = _hash(k3, cfg["features2d"], cfg["trainingset"])
+    tcfg = cfg["trainingset"]  # only these options shape the positives (negatives come later)
+    kp_pairs = _hash(k3, cfg["features2d"], tcfg["alpha_px"], tcfg["tau_px"], tcfg["phi_m"])
     cloud_xyz = cloud.xyz
 
     def image_pairs(i: int) -> dict[str, np.ndarray]:

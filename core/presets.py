@@ -26,9 +26,18 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "localize": localize_config.DEFAULT_CONFIG,
 }
 
+# 3D-SIFT tuned on the 7-Scenes kitchen (Kinect colour): a lower contrast threshold and no
+# edge / border rejection give ~10k keypoints there instead of ~3k (measured).
+_DENSE_SIFT3D = {"sift3d": {"min_contrast": 0.003, "edge_ratio": 0.0, "max_border_offset": 10.0}}
+
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    "paper": {
+        "features3d": _DENSE_SIFT3D,
+        "matcher": {"fine": {"n_trees": [50, 100], "max_splits": [4095, 16383],
+                             "positive_weight": [1.0]}},
+    },
     "fast": {
+        "features3d": _DENSE_SIFT3D,
         "trainingset": {"hard_negatives_per_positive": 2},
         "matcher": {
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},

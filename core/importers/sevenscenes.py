@@ -19,9 +19,14 @@ cy = 238.6 px with 2.42 px (README figure 525 / 315.5 / 237.3: 2.70 px); its bes
 from 308 px for edges at 1 m to 316 px at 3 m, which is the ~3 cm Kinect IR-RGB baseline.
 Held-out frames confirm it (2.37 vs 2.55 px, 2.13 vs 2.30 px), and so does multi-view
 colour consistency of the fused cloud (mean grey std per 2 cm voxel, 55 frames): baseline
-12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33. The scene's colour
-camera pose is the depth pose shifted by (tx, ty, 0); ``color_baseline=False`` keeps the
-depth pose with a parallax-free model (the brief's convention).
+12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33.
+
+Default (``color_baseline=False``): the scene's colour camera pose is the depth camera's pose,
+with the parallax-free intrinsics measured here. Localizing the development queries, pose
+estimates land closer to the depth camera's pose (median 2.5 cm) than to the baseline-shifted
+colour pose (4.0 cm): at the kitchen's 1-3 m depths a 3 cm lateral shift and an 8 px
+principal-point shift are nearly confounded, and PnP cannot tell them apart.
+``color_baseline=True`` writes the baseline-shifted colour pose instead.
 
 The train frames' depth is fused into one coloured cloud averaged per voxel; query frames
 only contribute their image and pose. Rotations are projected to SO(3) (the ground truth
@@ -361,7 +366,7 @@ def _prefetch(src: Path, frames: list[int]) -> Iterator[tuple[int, np.ndarray, n
 def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size: float = 0.01,
                    fuse_every: int = 1, measure_registration: bool = True,
                    progress: Progress | None = None, min_views: int = 2,
-                   color_baseline: bool = True) -> ImportReport:
+                   color_baseline: bool = False) -> ImportReport:
     """Import frames of ``src`` into scene directory ``dst``; returns an ImportReport.
 
     ``train`` / ``query``: slices over frame numbers (see ``parse_slice``); they must not

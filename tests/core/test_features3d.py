@@ -61,6 +61,20 @@ def test_sift3d_fires_on_blobs_not_on_uniform_patch() -> None:
     assert 0.6 < np.median(ratio) < 1.6
 
 
+def test_sift3d_rejects_blobs_cut_by_the_cloud_border() -> None:
+    xyz, rgb, blobs = blob_plane(seed=1, size=0.5, uniform_from=0.5)
+    keep = xyz[:, 1] > 0.07  # the first row of blobs is cut in half by the border
+    xyz, rgb = xyz[keep], rgb[keep]
+    inner = np.flatnonzero(blobs[:, 1] > 0.12)
+    at_border = []
+    for offset in (100.0, 0.5):  # border test off, strict
+        kp, _, _ = f3.detect_keypoints(xyz, rgb, {**CFG, "sift3d": {"max_border_offset": offset}})
+        at_border.append(int(np.sum(kp[:, 1] < 0.085)))
+        d, j = cKDTree(blobs[:, :2]).query(kp[:, :2])
+        assert set(inner) <= set(j[d < 0.01])  # whole blobs are kept either way
+    assert at_border[0] >= 3 and at_border[1] == 0
+
+
 def test_uniform_cloud_has_no_sift_keypoints() -> None:
     xyz, rgb, _ = blob_plane(size=0.3, uniform_from=0.0)
     kp, scale, resp = f3.detect_keypoints(xyz, rgb, CFG)
