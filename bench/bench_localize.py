@@ -4,7 +4,13 @@
         --out bench/results/localize.json
 
 Each map is evaluated on the same queries (in-process; image decode included in the total).
-Prints one table row per map and writes JSON with the summaries and per-stage p50/p95.
+``--variants`` adds query-time option sets, e.g. pose solvers:
+
+    --variants '{"mlesac": {}, "poselib": {"pose": {"method": "poselib"}},
+                 "magsac": {"pose": {"method": "magsac"}}}'
+
+Prints one table row per map (and variant) and writes JSON with the summaries and per-stage
+p50/p95.
 """
 
 from __future__ import annotations
@@ -40,19 +46,30 @@ def main() -> int:
     ap.add_argument("--scene", required=True)
     ap.add_argument("--split", default="query")
     ap.add_argument("--out", default="bench/results/localize.json")
+    ap.add_argument("--variants", default='{"": {}}', help="JSON {name: overrides}")
+    ap.add_argument("--warmup", type=int, default=1, help="untimed queries first (JIT, caches)")
     a = ap.parse_args()
+    variants = json.loads(a.variants)
     results = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0]},
                "scene": a.scene, "maps": {}}
     for md in a.maps:
         t0 = time.perf_counter()
         m = load_map(md)
         load_s = time.perf_counter() - t0
-        ev = evaluate(m, a.scene, a.split)
-        results["maps"][m.map_id] = {
-            "preset": m.meta.get("preset"), "n_keypoints3d": m.n_keypoints, "load_seconds": load_s,
-            "summary": ev["summary"], "stages_ms": stage_stats(ev["queries"]),
-            "queries": ev["queries"],
-        }
+        for name, ov in variants.items():
+            if a.warmup:
+                from core.localize import localize_image
+                from core.scenes import load_image, read_scene
+
+                im = read_scene(a.scene).split(a.split)[0]
+                for _ in range(a.warmup):
+                    localize_image(m, load_image(im.path), im.camera, ov)
+            ev = evaluate(m, a.scene, a.split, overrides=ov)
+            results["maps"][m.map_id + (f"/{name}" if name else "")] = {
+                "preset": m.meta.get("preset"), "n_keypoints3d": m.n_keypoints,
+                "load_seconds": load_s, "overrides": ov, "summary": ev["summary"],
+                "stages_ms": stage_stats(ev["queries"]), "queries": ev["queries"],
+            }
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(results, indent=1, default=lambda o: None))
     hdr = (f"{'map':<20} {'preset':<7} {'loc%':>5} {'med cm':>7} {'med deg':>7} {'5cm5d':>6} "

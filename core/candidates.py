@@ -77,13 +77,21 @@ class CandidateIndex:
             index.hnsw.efSearch = int(cfg["ef_search"])
         return cls(desc, kp, cfg, index)
 
-    def search(self, query: np.ndarray, k: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Candidate pairs (i2, i3), unique, for query descriptors (N2, 128)."""
+    def search(self, query: np.ndarray, k: int | None = None, ef_search: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Candidate pairs (i2, i3), unique, for query descriptors (N2, 128): the 3D keypoints
+        of each query descriptor's ``k`` nearest training descriptors."""
+        import faiss
+
         k = int(k or self.config["k"])
+        params = None
+        if hasattr(self.index, "hnsw"):  # per call: no shared state between concurrent queries
+            ef = max(int(ef_search or self.config["ef_search"]), k)
+            params = faiss.SearchParametersHNSW(efSearch=ef)
         if len(query) == 0:
             e = np.zeros(0, np.int64)
             return e, e
-        _, nn = self.index.search(np.ascontiguousarray(query, np.float32), k)
+        _, nn = self.index.search(np.ascontiguousarray(query, np.float32), k, params=params)
         i2 = np.repeat(np.arange(len(query)), k)
         flat = nn.reshape(-1)
         ok = flat >= 0

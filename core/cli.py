@@ -95,8 +95,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--train", required=True, help="frame slice A:B:STEP")
     s.add_argument("--query", required=True, help="frame slice C:D:STEP")
     s.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
-    s.add_argument("--color-baseline", action="store_true",
-                   help="model the IR-RGB baseline: write the shifted colour-camera pose")
+    s.add_argument("--no-color-baseline", dest="color_baseline", action="store_false",
+                   help="ignore the IR-RGB baseline: write the depth-camera pose")
     s.set_defaults(fn=cmd_import_7scenes)
     s = sub.add_parser("demo-scene", help="write the synthetic demo scene")
     s.add_argument("scene")

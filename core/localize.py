@@ -81,12 +81,14 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
     cfg = merge_config(m.config, overrides, "config")
     lcfg = cfg["localize"]
     t: dict[str, float] = {}
-    t0 = time.perf_counter()
+    t0 = t_start = time.perf_counter()
 
     def lap(name: str) -> None:
         nonlocal t0
         now = time.perf_counter()
         t[name] = (now - t0) * 1e3
+        t.pop("total", None)
+        t["total"] = (now - t_start) * 1e3
         t0 = now
 
     image, camera = _scaled(image, camera, int(lcfg["max_image_side"]))
@@ -97,7 +99,8 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         return LocalizationResult(False, None, n_kp, 0, 0, 0, 0.0,
                                   "too few image keypoints (textureless or tiny image)", t)
     if cfg["candidates"]["enabled"] and m.candidates is not None:
-        c2, c3 = m.candidates.search(f2d.descriptors)
+        c2, c3 = m.candidates.search(f2d.descriptors, int(cfg["candidates"]["k"]),
+                                     int(cfg["candidates"]["ef_search"]))
         lap("candidates")
         i2, i3, p, n_scored = m.matcher.match_candidates(
             f2d.descriptors, m.descriptors, c2, c3, bool(lcfg["coarse_on_candidates"]))
@@ -119,7 +122,6 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
     if est is None:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   "no pose consistent with enough matches", t)
-    t["total"] = sum(t.values())
     return LocalizationResult(
         True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
         pose_confidence(est, n_match), None, t, pts2d[est.inliers], pts3d[est.inliers])

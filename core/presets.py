@@ -33,7 +33,7 @@ _DENSE_SIFT3D = {"sift3d": {"min_contrast": 0.003, "edge_ratio": 0.0, "max_borde
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "features3d": _DENSE_SIFT3D,
-        "matcher": {"fine": {"n_trees": [50, 100], "max_splits": [4095, 16383],
+        "matcher": {"fine": {"n_trees": [30, 60], "max_splits": [4095, 16383],
                              "positive_weight": [1.0]}},
     },
     "fast": {

@@ -21,12 +21,12 @@ Held-out frames confirm it (2.37 vs 2.55 px, 2.13 vs 2.30 px), and so does multi
 colour consistency of the fused cloud (mean grey std per 2 cm voxel, 55 frames): baseline
 12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33.
 
-Default (``color_baseline=False``): the scene's colour camera pose is the depth camera's pose,
-with the parallax-free intrinsics measured here. Localizing the development queries, pose
-estimates land closer to the depth camera's pose (median 2.5 cm) than to the baseline-shifted
-colour pose (4.0 cm): at the kitchen's 1-3 m depths a 3 cm lateral shift and an 8 px
-principal-point shift are nearly confounded, and PnP cannot tell them apart.
-``color_baseline=True`` writes the baseline-shifted colour pose instead.
+Default (``color_baseline=True``): the scene's colour camera pose is the depth pose shifted by
+(tx, ty, 0) with the intrinsics measured here. Measured on the development split (fast preset,
+same code otherwise): the parallax-free fit (f = 530.8, cx = 311.5, cy = 238.6, depth pose)
+gives median 4.9 cm / 1.53 deg, with a -2.7 cm forward bias that its 1 % larger focal length
+explains; the baseline model gives 4.0 cm / 1.24 deg. ``color_baseline=False`` writes the depth
+pose with the parallax-free model.
 
 The train frames' depth is fused into one coloured cloud averaged per voxel; query frames
 only contribute their image and pose. Rotations are projected to SO(3) (the ground truth
@@ -366,7 +366,7 @@ def _prefetch(src: Path, frames: list[int]) -> Iterator[tuple[int, np.ndarray, n
 def import_7scenes(src: Path, dst: Path, train: slice, query: slice, voxel_size: float = 0.01,
                    fuse_every: int = 1, measure_registration: bool = True,
                    progress: Progress | None = None, min_views: int = 2,
-                   color_baseline: bool = False) -> ImportReport:
+                   color_baseline: bool = True) -> ImportReport:
     """Import frames of ``src`` into scene directory ``dst``; returns an ImportReport.
 
     ``train`` / ``query``: slices over frame numbers (see ``parse_slice``); they must not

@@ -1,0 +1,43 @@
+"""The fast preset's shortlist: recall of the true 3D keypoint, k honoured, storage round trip."""
+
+import numpy as np
+import pytest
+
+from core.candidates import CandidateIndex
+from core.errors import InvalidInputError
+
+
+def data(seed=0, n3=500, per=4):
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(n3, 128)).astype(np.float32)
+    kp = np.repeat(np.arange(n3), per)
+    desc = centres[kp] + 0.05 * rng.normal(size=(len(kp), 128)).astype(np.float32)
+    return rng, centres, kp, desc
+
+
+@pytest.mark.parametrize("index", ["hnsw", "flat"])
+def test_shortlist_contains_true_keypoint(index):
+    rng, centres, kp, desc = data()
+    ci = CandidateIndex.build(desc, kp, {"index": index, "max_per_keypoint": 3})
+    assert np.bincount(ci.kp3d).max() <= 3
+    truth = rng.integers(0, len(centres), 200)
+    q = centres[truth] + 0.05 * rng.normal(size=(200, 128)).astype(np.float32)
+    i2, i3 = ci.search(q, k=3)
+    hit = np.zeros(200, bool)
+    hit[i2[i3 == truth[i2]]] = True
+    assert hit.mean() > 0.95
+    # unique pairs, at most k per query keypoint
+    assert len(set(zip(i2.tolist(), i3.tolist(), strict=True))) == len(i2)
+    assert np.bincount(i2).max() <= 3
+    j2, _ = ci.search(q, k=1)
+    assert np.bincount(j2).max() == 1
+
+
+def test_roundtrip_and_bad_config():
+    _, _, kp, desc = data(1, n3=50)
+    ci = CandidateIndex.build(desc, kp, {})
+    back = CandidateIndex.from_arrays(ci.arrays(), {})
+    q = desc[:10]
+    assert np.array_equal(np.c_[ci.search(q)], np.c_[back.search(q)])
+    with pytest.raises(InvalidInputError):
+        CandidateIndex.build(desc, kp, {"index": "annoy"})
