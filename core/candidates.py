@@ -87,7 +87,7 @@ class CandidateIndex:
         params = None
         if hasattr(self.index, "hnsw"):  # per call: no shared state between concurrent queries
             ef = max(int(ef_search or self.config["ef_search"]), k)
-            params = faiss.SearchParametersHNSW(efSearch=ef)
+            params = faiss.SearchParametersHNSW(efSearch=ef)  # type: ignore[call-arg]
         if len(query) == 0:
             e = np.zeros(0, np.int64)
             return e, e
