@@ -27,7 +27,7 @@ test: setup lint typecheck
 demo-map: setup
 	@test -f $(DEMO_MAP)/map.json || ( \
 	  $(BIN)/scanloc demo-scene $(DEMO_SCENE) --seed 0 && \
-	  $(BIN)/scanloc build-map $(DEMO_SCENE) --out $(DEMO_MAP) --preset fast )
+	  $(BIN)/scanloc build-map $(DEMO_SCENE) --out $(DEMO_MAP) --preset demo )
 
 serve: demo-map
 	@bash scripts/serve.sh "$(BIN)" "$(DEMO_SCENE)" "$(PORT)"

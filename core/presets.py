@@ -5,6 +5,7 @@
   > 0.5, two-way best matches, MLESAC + P3P, refinement.
 - ``fast`` (service default): a shortlist of candidate 3D keypoints per query keypoint in
   front of the same Descriptor-Matcher, a smaller forest trained with hard negatives.
+- ``demo``: ``fast`` with fixed matcher hyper-parameters (no grid search), for the demo map.
 """
 
 from __future__ import annotations
@@ -45,6 +46,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         "candidates": {"enabled": True},
     },
 }
+# The embedded demo map (`make serve`, the Docker image): the fast preset with its matcher
+# hyper-parameters fixed to the values its grid search picks on 7-Scenes, so that the first
+# start builds in a few minutes instead of running the whole grid.
+PRESETS["demo"] = PRESETS["fast"] | {"matcher": {
+    "coarse": {"max_splits": [1023], "positive_weight": [16.0]},
+    "fine": {"n_trees": [30], "max_splits": [8191], "positive_weight": [2.0]}}}
 
 
 def build_config(preset: str = "paper", overrides: Mapping[str, Any] | None = None

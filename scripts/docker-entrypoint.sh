@@ -13,6 +13,6 @@ if ! compgen -G "$models/*/map.json" >/dev/null; then
   if [ ! -f "$scene/cameras.json" ]; then
     scanloc demo-scene "$scene" --seed 0
   fi
-  scanloc build-map "$scene" --out "$models/$default_map" --preset fast
+  scanloc build-map "$scene" --out "$models/$default_map" --preset demo
 fi
 exec uvicorn --factory app.main:create_app --host 0.0.0.0 --port "$port" "$@"

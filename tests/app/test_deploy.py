@@ -66,7 +66,7 @@ def test_entrypoint_builds_no_map_when_one_exists(tmp_path: Path, models: Path) 
     lines = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
                            capture_output=True, text=True, check=True).stdout.splitlines()
     assert lines[0] == f"scanloc demo-scene {empty}/.demo-scene --seed 0"
-    assert lines[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset fast"
+    assert lines[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset demo"
     assert lines[2].startswith("uvicorn --factory app.main:create_app")
 
 
