@@ -109,8 +109,10 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
         raise SceneFormatError(f"cameras.json images[{i}] lacks key {e}") from e
     except (TypeError, ValueError) as e:
         raise SceneFormatError(f"cameras.json images[{i}]: {e}") from e
-    path = (root / file).resolve()
-    if root.resolve() not in path.parents:
+    # lexical check ('..', absolute paths): a scene may symlink its images/ elsewhere
+    base = Path(os.path.abspath(root))
+    path = Path(os.path.normpath(base / file))
+    if base not in path.parents:
         raise SceneFormatError(f"images[{i}].file escapes the scene directory: {file}")
     return SceneImage(file, path, split, camera, Pose(R, t))
 
