@@ -35,8 +35,8 @@ serve: demo-map
 openapi: setup
 	$(BIN)/python -m app.openapi_export openapi/openapi.json
 
-bench: setup
-	$(BIN)/python bench/bench_localize.py --help
+bench: demo-map
+	$(BIN)/python bench/bench_localize.py $(DEMO_MAP) --scene $(DEMO_SCENE) --out bench/results/localize-demo.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
