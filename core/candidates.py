@@ -17,6 +17,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError
+from core.trainingset import first_n_per_group
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,          # paper preset: no shortlist (exhaustive product matching)
@@ -49,9 +50,7 @@ class CandidateIndex:
         order = rng.permutation(len(pos_kp3d))
         kp = pos_kp3d[order]
         srt = np.argsort(kp, kind="stable")
-        kp_s = kp[srt]
-        rank = np.arange(len(kp_s)) - np.searchsorted(kp_s, kp_s)
-        keep = np.sort(order[srt[rank < int(cfg["max_per_keypoint"])]])
+        keep = np.sort(order[srt[first_n_per_group(kp[srt], int(cfg["max_per_keypoint"]))]])
         desc = np.ascontiguousarray(pos_desc2d[keep], np.float32)
         return cls(desc, pos_kp3d[keep].astype(np.int64), cfg, _make_index(desc, cfg))
 
@@ -96,8 +95,8 @@ class CandidateIndex:
         flat = nn.reshape(-1)
         ok = flat >= 0
         i2, i3 = i2[ok], self.kp3d[flat[ok]]
-        key = np.unique(i2 * (int(self.kp3d.max()) + 1) + i3)
         n3 = int(self.kp3d.max()) + 1
+        key = np.unique(i2 * n3 + i3)
         return key // n3, key % n3
 
 

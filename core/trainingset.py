@@ -160,8 +160,7 @@ def sample_negatives(pos_kp3d: np.ndarray, pos_desc2d: np.ndarray, kp_xyz: np.nd
         # keep at most n_rand per positive
         order = np.argsort(base, kind="stable")
         base, cand = base[order], cand[order]
-        rank = np.arange(len(base)) - np.searchsorted(base, base)
-        keep = rank < n_rand
+        keep = first_n_per_group(base, n_rand)
         out_pos.append(base[keep])
         out_kp.append(cand[keep])
     n_hard = int(cfg["hard_negatives_per_positive"])
@@ -178,14 +177,19 @@ def sample_negatives(pos_kp3d: np.ndarray, pos_desc2d: np.ndarray, kp_xyz: np.nd
         cand = pos_kp3d[nn.reshape(-1)]
         ok = _valid_negative(pos_kp3d[base], cand, kp_xyz, desc3d, beta, gamma)
         base, cand = base[ok], cand[ok]
-        rank = np.arange(len(base)) - np.searchsorted(base, base)
-        keep = rank < n_hard
+        keep = first_n_per_group(base, n_hard)
         out_pos.append(base[keep])
         out_kp.append(cand[keep])
     if not out_pos:
         e = np.zeros(0, np.int64)
         return e, e
     return np.concatenate(out_pos).astype(np.int64), np.concatenate(out_kp).astype(np.int64)
+
+
+def first_n_per_group(sorted_keys: np.ndarray, n: int) -> np.ndarray:
+    """Mask keeping the first ``n`` entries of each run of equal keys in a sorted array."""
+    rank = np.arange(len(sorted_keys)) - np.searchsorted(sorted_keys, sorted_keys)
+    return rank < n
 
 
 def _valid_negative(kp_a: np.ndarray, kp_b: np.ndarray, kp_xyz: np.ndarray,
