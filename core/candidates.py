@@ -72,7 +72,7 @@ class CandidateIndex:
             raise MapFormatError(f"candidate index is missing or corrupt: {e}") from e
         if index.ntotal != len(desc) or len(kp) != len(desc):
             raise MapFormatError("candidate index does not match its descriptors")
-        if cfg["index"] == "hnsw":
+        if hasattr(index, "hnsw"):  # the stored index decides, whatever the config says
             index.hnsw.efSearch = int(cfg["ef_search"])
         return cls(desc, kp, cfg, index)
 

@@ -1,8 +1,9 @@
 """Map building: scene directory -> stored map (features3d, training set, matcher, index).
 
-Stage outputs are kept in a work directory (default: a hidden sibling of the output,
-``.NAME.work``) keyed by a hash of the options that produce them, so an interrupted build
-resumes where it stopped and a changed option recomputes only the stages it affects.
+Stage outputs (3D features, per-image pairs, the trained matcher) are kept in a work
+directory (default: a hidden sibling of the output, ``.NAME.work``) keyed by a hash of what
+produces them (options; for the matcher, its training data), so an interrupted build resumes
+where it stopped and a changed option recomputes only the stages it affects.
 The map itself is written atomically (core.mapio.save_map).
 """
 
@@ -23,8 +24,8 @@ from core.candidates import CandidateIndex
 from core.errors import SceneFormatError
 from core.features2d import extract_2d
 from core.features3d import extract_3d
-from core.mapio import check_map_id, save_map
-from core.matcher import train_matcher
+from core.mapio import check_map_id, json_default, save_map
+from core.matcher import DescriptorMatcher, train_matcher
 from core.presets import build_config
 from core.scenes import load_image, read_scene
 from core.trainingset import TrainingSet, pairs_for_image, sample_negatives
@@ -47,6 +48,15 @@ class BuildReport:
 
 def _hash(*parts: object) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.data)
+    return h.hexdigest()
 
 
 def _cached(path: Path, key: str) -> dict[str, np.ndarray] | None:
@@ -145,10 +155,18 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
 
     # 3. Descriptor-Matcher
     t0 = time.perf_counter()
-    X, y = ts.pairs(desc3d)
-    matcher = train_matcher(X, y, pos_desc2d.shape[1], cfg["matcher"],
-                            progress=lambda s, f: say(s, 0.7 + 0.25 * f))
-    del X, y
+    # keyed by the training data itself: options that do not change the pairs reuse it
+    km = _hash(_digest(pos_desc2d, pos_kp3d, neg_pos, neg_kp3d, desc3d), cfg["matcher"])
+    got_m = _cached(work / "matcher.npz", km)
+    if got_m is not None:
+        matcher = DescriptorMatcher.from_arrays(got_m, json.loads(str(got_m["report"])))
+    else:
+        X, y = ts.pairs(desc3d)
+        matcher = train_matcher(X, y, pos_desc2d.shape[1], cfg["matcher"],
+                                progress=lambda s, f: say(s, 0.7 + 0.25 * f))
+        del X, y
+        report = json.dumps(matcher.report, default=json_default)
+        _store(work / "matcher.npz", km, matcher.arrays() | {"report": np.array(report)})
     times["matcher"] = time.perf_counter() - t0
 
     # 4. candidate index (fast preset)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from core.candidates import CandidateIndex
+from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
 from core.matcher import DescriptorMatcher
 
@@ -58,7 +59,11 @@ class Map:
 
     @property
     def config(self) -> dict[str, Any]:
-        return dict(self.meta["config"])
+        """The build config over the current defaults (options added since the map was built
+        take their default)."""
+        from core.presets import STAGE_DEFAULTS
+
+        return merge_config(STAGE_DEFAULTS, self.meta["config"], "map config")
 
     @property
     def n_keypoints(self) -> int:
@@ -97,7 +102,7 @@ def save_map(out_dir: Path, meta: dict[str, Any], xyz: np.ndarray, descriptors: 
     try:
         for name, data in files.items():
             (stage / name).write_bytes(data)
-        (stage / "map.json").write_text(json.dumps(doc, indent=1, default=_json_default))
+        (stage / "map.json").write_text(json.dumps(doc, indent=1, default=json_default))
         _fsync_dir(stage)
         replace_dir(stage, out_dir)
     finally:
@@ -128,7 +133,7 @@ def _fsync_dir(path: Path) -> None:
             os.fsync(f.fileno())
 
 
-def _json_default(o: object) -> object:
+def json_default(o: object) -> object:
     if isinstance(o, np.integer):
         return int(o)
     if isinstance(o, np.floating):

@@ -72,8 +72,16 @@ def test_build_resumes_from_stage_outputs(small_map, tmp_path):
     scene, map_dir = small_map
     work = map_dir.parent / ".small.work"
     assert (work / "features3d.npz").is_file() and any((work / "pairs").iterdir())
-    mtime = (work / "features3d.npz").stat().st_mtime_ns
+    mtimes = {f: (work / f).stat().st_mtime_ns for f in ("features3d.npz", "matcher.npz")}
     rep = build_map(scene, tmp_path / "again", preset="fast", overrides=SMALL_MATCHER,
                     work_dir=work)
-    assert (work / "features3d.npz").stat().st_mtime_ns == mtime  # reused, not recomputed
+    for f, t in mtimes.items():  # reused, not recomputed
+        assert (work / f).stat().st_mtime_ns == t, f
     assert rep.n_keypoints3d == load_map(map_dir).n_keypoints
+    assert rep.stage_seconds["matcher"] < 5.0  # loaded, not trained
+    a, b = load_map(map_dir).matcher, load_map(tmp_path / "again").matcher
+    assert np.array_equal(a.fine.threshold, b.fine.threshold)
+    # another matcher option retrains (and does not overwrite the first map's trees)
+    other = SMALL_MATCHER | {"matcher": SMALL_MATCHER["matcher"] | {"seed": 1}}
+    build_map(scene, tmp_path / "seed1", preset="fast", overrides=other, work_dir=work)
+    assert (work / "matcher.npz").stat().st_mtime_ns != mtimes["matcher.npz"]
