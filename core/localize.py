@@ -117,7 +117,7 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   f"too few 2D-3D matches ({n_match})", t)
     pts2d, pts3d = f2d.keypoints[i2], m.xyz[i3]
-    est = estimate_pose(pts2d, pts3d, camera, cfg["pose"])
+    est = estimate_pose(pts2d, pts3d, camera, cfg["pose"], prior=p)
     lap("pose")
     if est is None:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,

@@ -71,7 +71,7 @@ class DescriptorMatcher:
         Returns (i2, i3, p) of pairs with forest probability > 0.5, and the number of
         pairs that passed the coarse stage."""
         i2, i3 = self.coarse.product_positive(desc2d, desc3d)
-        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3)
+        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=0.5)
         keep = p > 0.5
         return i2[keep], i3[keep], p[keep], int(len(i2))
 
@@ -83,7 +83,7 @@ class DescriptorMatcher:
             c = self.coarse.predict_pairs(desc2d, desc3d, i2, i3) > 0.5
             i2, i3 = i2[c], i3[c]
         n_coarse = int(len(i2))
-        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3)
+        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=0.5)
         keep = p > 0.5
         return i2[keep], i3[keep], p[keep], n_coarse
 

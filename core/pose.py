@@ -13,6 +13,11 @@ seen by a pinhole ``Camera`` (no distortion). The result is ``cam_from_world`` (
   error falls within the threshold with probability 0.95 (2-dof chi-square). Points behind
   the camera count as outliers. Termination is adaptive: stop after
   ``log(1 - confidence) / log(1 - w^3)`` samples, ``w`` = inlier ratio of the best model.
+  With ``sampling="guided"`` (Guided-MLESAC, Tordoff & Murray 2005) a match is drawn with
+  probability proportional to its ``prior`` (the forest's match probability minus 0.5, plus
+  ``guided_floor``: measured on 7-Scenes, the inlier rate of matches rises from 11 % at
+  p = 0.5-0.55 to 91 % at p = 0.9-0.95), and ``w`` is the inliers' share of the sampling
+  weight; the scoring is unchanged.
 * ``"poselib"``: PoseLib 2.0.5 LO-RANSAC (``estimate_absolute_pose``) with bundle adjustment.
 * ``"magsac"``: OpenCV USAC with MAGSAC++ scoring (``cv2.solvePnPRansac`` with ``UsacParams``).
 
@@ -44,6 +49,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "max_iterations": 10000,  # cap on minimal samples drawn
     "min_iterations": 100,  # minimal samples drawn at least (before adaptive stop)
     "confidence": 0.9999,  # probability of drawing one all-inlier sample (adaptive stop)
+    "sampling": "uniform",  # MLESAC samples: "uniform" (paper) | "guided" (by match prior)
+    "guided_floor": 0.01,  # guided: weight = max(prior - 0.5, 0) + floor
     "refine": "lm",  # "lm": robust LM on inliers + inlier re-selection, repeated | "none"
     "min_inliers": 12,  # fewer inliers => no pose (None)
     "seed": 0,  # RNG seed for the sampler (all methods)
@@ -149,8 +156,23 @@ def _needed_samples(inlier_ratio: float, confidence: float) -> float:
     return math.log(1.0 - confidence) / math.log(1.0 - w3)
 
 
-def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
-            ) -> tuple[Pose, int] | None:
+def _sample_weighted(rng: np.random.Generator, cdf: np.ndarray, size: int) -> np.ndarray:
+    """(<= size, 3) triplets of distinct indices drawn with probabilities given by ``cdf``
+    (normalised cumulative weights); rows with a repeated index are redrawn a few times."""
+    out = np.zeros((0, 3), np.int64)
+    for _ in range(8):
+        need = size - len(out)
+        if need <= 0:
+            break
+        idx = np.searchsorted(cdf, rng.random((2 * need, 3)) * cdf[-1], side="right")
+        idx = np.minimum(idx, len(cdf) - 1)
+        ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+        out = np.vstack([out, idx[ok][:need]])
+    return out
+
+
+def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
+            prior: np.ndarray | None = None) -> tuple[Pose, int] | None:
     """MLESAC + P3P; returns (best hypothesis, minimal samples drawn) or None."""
     n = len(uv)
     thr2 = float(cfg["threshold_px"]) ** 2
@@ -162,13 +184,19 @@ def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any
     rng = np.random.default_rng(cfg["seed"])
     max_it, min_it = int(cfg["max_iterations"]), int(cfg["min_iterations"])
     batch = max(1, min(64, _BATCH_ELEMENTS // (4 * n)))
+    q = None
+    if cfg["sampling"] == "guided" and prior is not None:
+        q = np.maximum(np.asarray(prior, np.float64) - 0.5, 0.0) + float(cfg["guided_floor"])
+        q /= q.sum()
+        cdf = np.cumsum(q)
     best: tuple[float, np.ndarray, np.ndarray] | None = None
     needed, it = math.inf, 0
     while it < max_it and (it < min_it or it < needed):
         target = min(float(max_it), max(float(min_it), needed))  # no overshoot past the need
         size = min(batch, max(1, math.ceil(target) - it))
         Rs, ts = [], []
-        for idx in _sample_triplets(rng, n, size):
+        samples = _sample_triplets(rng, n, size) if q is None else _sample_weighted(rng, cdf, size)
+        for idx in samples:
             for sol in poselib.p3p(rays[idx], X[idx]):
                 Rs.append(sol.R)
                 ts.append(sol.t)
@@ -185,14 +213,16 @@ def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any
         k = int(np.argmin(nll))
         if best is None or nll[k] < best[0]:
             best = (float(nll[k]), R[k], t[k])
-            needed = _needed_samples(float(np.mean(e2[k] < thr2)), float(cfg["confidence"]))
+            inl = e2[k] < thr2
+            w = float(np.mean(inl)) if q is None else float(q[inl].sum())
+            needed = _needed_samples(w, float(cfg["confidence"]))
     if best is None:
         return None
     return Pose(best[1].copy(), best[2].copy()), it
 
 
-def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
-             ) -> tuple[Pose, int] | None:
+def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
+             prior: np.ndarray | None = None) -> tuple[Pose, int] | None:
     """PoseLib LO-RANSAC (P3P samples, local optimisation, Cauchy bundle adjustment)."""
     cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
            "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
@@ -208,8 +238,8 @@ def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, An
         info.get("iterations", 0))
 
 
-def _magsac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any]
-            ) -> tuple[Pose, int] | None:
+def _magsac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
+            prior: np.ndarray | None = None) -> tuple[Pose, int] | None:
     """OpenCV USAC with MAGSAC++ scoring and sigma-consensus local optimisation."""
     params = cv2.UsacParams()
     params.score = cv2.SCORE_METHOD_MAGSAC
@@ -229,8 +259,9 @@ def _magsac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any
     return Pose(R, np.asarray(tvec, dtype=np.float64).reshape(3)), 0
 
 
-METHODS: dict[str, Callable[[np.ndarray, np.ndarray, Camera, Mapping[str, Any]],
-                            tuple[Pose, int] | None]] = {
+# (points2d, points3d, camera, config, prior) -> (pose, samples drawn); only MLESAC uses prior
+METHODS: dict[str, Callable[[np.ndarray, np.ndarray, Camera, Mapping[str, Any],
+                             np.ndarray | None], tuple[Pose, int] | None]] = {
     "mlesac": _mlesac,
     "poselib": _poselib,
     "magsac": _magsac,
@@ -306,6 +337,12 @@ def _check_config(cfg: Mapping[str, Any]) -> None:
     thr = cfg["threshold_px"]
     if not isinstance(thr, int | float) or not math.isfinite(thr) or thr <= 0:
         raise InvalidInputError(f"pose.threshold_px must be a positive number, got {thr!r}")
+    if cfg["sampling"] not in ("uniform", "guided"):
+        raise InvalidInputError(f"pose.sampling must be 'uniform' or 'guided', "
+                                f"got {cfg['sampling']!r}")
+    fl = cfg["guided_floor"]
+    if not isinstance(fl, int | float) or not math.isfinite(fl) or fl <= 0:
+        raise InvalidInputError(f"pose.guided_floor must be a positive number, got {fl!r}")
     conf = cfg["confidence"]
     if not isinstance(conf, int | float) or not 0.0 < conf < 1.0:
         raise InvalidInputError(f"pose.confidence must be in (0, 1), got {conf!r}")
@@ -324,8 +361,11 @@ def _select(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: floa
 
 
 def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
-                  config: Mapping[str, Any] | None = None) -> PoseEstimate | None:
+                  config: Mapping[str, Any] | None = None, prior: np.ndarray | None = None
+                  ) -> PoseEstimate | None:
     """Robust ``cam_from_world`` from matches ``points2d`` (N, 2) px <-> ``points3d`` (N, 3) m.
+
+    ``prior`` (N,): match probabilities in [0, 1] for guided sampling (``sampling="guided"``).
 
     ``config`` overrides ``DEFAULT_CONFIG`` (unknown keys raise). Returns None when N < 4 or no
     pose has at least ``min_inliers`` inliers. Raises ``InvalidInputError`` on bad shapes,
@@ -339,10 +379,12 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
         raise InvalidInputError(f"camera must be a core.geometry.Camera, got {type(camera)}")
     cfg = merge_config(DEFAULT_CONFIG, config, "pose")
     _check_config(cfg)
+    if prior is not None:
+        prior = check_array("prior", prior, (len(uv),))
     if len(uv) < 4:
         return None
     thr = float(cfg["threshold_px"])
-    found = METHODS[cfg["method"]](uv, X, camera, cfg)
+    found = METHODS[cfg["method"]](uv, X, camera, cfg, prior)
     if found is None:
         return None
     pose, iterations = found

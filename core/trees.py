@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -90,6 +91,7 @@ class TreeEnsemble:
         except KeyError as e:
             raise MapFormatError(f"matcher arrays lack {e}") from e
         te.validate()
+        _ = te.packed_nodes  # at load time, not on the first query
         return te
 
     def validate(self) -> None:
@@ -111,17 +113,26 @@ class TreeEnsemble:
         idx = np.arange(len(X))
         return self.predict_pairs(X, np.zeros((len(X), 0), np.float32), idx, idx)
 
-    def predict_pairs(self, A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray
-                      ) -> np.ndarray:
+    def predict_pairs(self, A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray,
+                      cut: float | None = None) -> np.ndarray:
         """Probabilities (M,) of the concatenated rows [A[ia], B[ib]], never materialised.
 
-        A: (N2, p), B: (N3, q) with p + q = n_features; compiled traversal (numba)."""
+        A: (N2, p), B: (N3, q) with p + q = n_features; compiled traversal (numba). With
+        ``cut``, a pair leaves the forest once its mean cannot exceed ``cut``: values above
+        ``cut`` are exact, the others are upper bounds <= ``cut``."""
         from core import treekernels
 
         if A.shape[1] + B.shape[1] != self.n_features:
             raise InvalidInputError("A and B widths must add up to the tree's feature count")
-        return treekernels.predict_pairs(A, B, ia, ib, self.left, self.right, self.feature,
-                                         self.threshold, self.proba, self.roots)
+        return treekernels.predict_pairs(A, B, ia, ib, self.packed_nodes, self.threshold,
+                                         self.proba, self.roots, cut)
+
+    @cached_property
+    def packed_nodes(self) -> np.ndarray:
+        """(M, 3) int32 (left, right, feature) rows, the compiled evaluator's layout."""
+        from core import treekernels
+
+        return treekernels.pack_nodes(self.left, self.right, self.feature)
 
     def product_positive(self, A: np.ndarray, B: np.ndarray, tree: int = 0,
                          min_proba: float = 0.5) -> tuple[np.ndarray, np.ndarray]:

@@ -67,6 +67,23 @@ def test_array_forest_equals_sklearn():
     assert np.array_equal(back.predict_proba(X[:100]), te.predict_proba(X[:100]))
 
 
+def test_forest_early_exit_is_exact_above_the_cut():
+    X, y, *_ = generated(2, n_pos=800)
+    rf = RandomForestClassifier(n_estimators=25, max_leaf_nodes=300, random_state=0).fit(X, y)
+    te = TreeEnsemble.from_sklearn(rf.estimators_, X.shape[1])
+    A, B = X[:, :128], X[:, 128:]
+    rng = np.random.default_rng(0)
+    ia, ib = rng.integers(0, len(X), 5000), rng.integers(0, len(X), 5000)
+    ia[:1000] = ib[:1000]  # true rows: many above the cut
+    exact = te.predict_pairs(A, B, ia, ib)
+    for cut in (0.3, 0.5, 0.8):
+        got = te.predict_pairs(A, B, ia, ib, cut=cut)
+        above = exact > cut + 1e-6
+        assert 50 < above.sum() < len(exact)
+        assert np.allclose(got[above], exact[above], atol=1e-6)
+        assert np.all(got[~above] <= cut + 1e-6) and np.all(got[~above] >= exact[~above] - 1e-6)
+
+
 def test_two_way_best_is_mutual():
     i2 = np.array([0, 0, 1, 1, 2])
     i3 = np.array([5, 6, 5, 7, 7])

@@ -171,12 +171,32 @@ def test_bad_inputs_raise(p2: np.ndarray, p3: np.ndarray) -> None:
 @pytest.mark.parametrize(
     "override",
     [{"method": "ransac"}, {"refine": "bundle"}, {"threshold_px": 0.0},
-     {"confidence": 1.0}, {"max_iterations": 0}, {"min_inliers": 2.5}, {"bogus": 1}],
+     {"confidence": 1.0}, {"max_iterations": 0}, {"min_inliers": 2.5}, {"bogus": 1},
+     {"sampling": "prosac"}, {"guided_floor": 0.0}],
 )
 def test_bad_config_raises(override: dict) -> None:
     uv, X, _, _ = _scene(n_in=20, n_out=0)
     with pytest.raises(InvalidInputError):
         estimate_pose(uv, X, CAM, override)
+
+
+def test_guided_sampling_uses_the_prior_and_stops_earlier() -> None:
+    # 10 % inliers; the prior ranks inliers higher on average (not perfectly)
+    uv, X, pose, truth = _scene(n_in=50, n_out=450, seed=4)
+    rng = np.random.default_rng(0)
+    prior = np.where(truth, rng.uniform(0.6, 0.95, len(truth)), rng.uniform(0.5, 0.75, len(truth)))
+    uni = estimate_pose(uv, X, CAM, {}, prior=prior)
+    gui = estimate_pose(uv, X, CAM, {"sampling": "guided"}, prior=prior)
+    assert uni is not None and gui is not None
+    for est in (uni, gui):
+        assert np.linalg.norm(est.cam_from_world.center - pose.center) < 0.05
+        assert est.inliers[truth].mean() > 0.9
+    assert gui.iterations < uni.iterations / 3
+    # without a prior, guided falls back to uniform sampling
+    same = estimate_pose(uv, X, CAM, {"sampling": "guided"})
+    assert same is not None and same.iterations == uni.iterations
+    with pytest.raises(InvalidInputError):
+        estimate_pose(uv, X, CAM, {"sampling": "guided"}, prior=prior[:-1])
 
 
 def test_default_config_untouched() -> None:
