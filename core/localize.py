@@ -78,7 +78,8 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         raise InvalidInputError(
             f"camera size {camera.width}x{camera.height} differs from the image "
             f"{image.shape[1]}x{image.shape[0]}")
-    cfg = merge_config(m.config, overrides, "config")
+    # the map's resolved config is shared between requests: read only, merged when overridden
+    cfg = merge_config(m.resolved_config, overrides, "config") if overrides else m.resolved_config
     lcfg = cfg["localize"]
     t: dict[str, float] = {}
     t0 = t_start = time.perf_counter()

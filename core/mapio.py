@@ -12,6 +12,7 @@ an existing map is replaced only once the new one is complete.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import io
 import json
@@ -22,6 +23,7 @@ import tempfile
 import time
 import uuid
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +62,13 @@ class Map:
     @property
     def config(self) -> dict[str, Any]:
         """The build config over the current defaults (options added since the map was built
-        take their default)."""
+        take their default); a copy the caller may change."""
+        return copy.deepcopy(self.resolved_config)
+
+    @cached_property
+    def resolved_config(self) -> dict[str, Any]:
+        """As ``config``, computed once and shared: read it, never modify it (the query path
+        uses it as is, saving a deep copy per request)."""
         from core.presets import STAGE_DEFAULTS
 
         return merge_config(STAGE_DEFAULTS, self.meta["config"], "map config")
@@ -200,5 +208,10 @@ def load_map(map_dir: str | os.PathLike[str]) -> Map:
             doc["config"].get("candidates", {}))
         if candidates.kp3d.max() >= len(xyz):
             raise MapFormatError("candidate index names 3D keypoints the map does not have")
-    return Map(str(doc.get("map_id", map_dir.name)), str(doc["version"]), doc,
-               xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates)
+    m = Map(str(doc.get("map_id", map_dir.name)), str(doc["version"]), doc,
+            xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates)
+    try:
+        _ = m.resolved_config  # at load, not on the first query
+    except (InvalidInputError, TypeError, AttributeError) as e:
+        raise MapFormatError(f"map config is invalid: {e}") from e
+    return m

@@ -43,7 +43,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "matcher": {
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
         },
-        "candidates": {"enabled": True, "ef_search": 32},
+        "candidates": {"enabled": True, "ef_search": 24},  # recall@8 0.96 (48: 0.99), same accuracy
         # Guided-MLESAC by the forest's match probability, at most 2,500 samples: measured on
         # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy
         "pose": {"sampling": "guided", "max_iterations": 2500},
