@@ -47,6 +47,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # Guided-MLESAC by the forest's match probability, at most 2,500 samples: measured on
         # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy
         "pose": {"sampling": "guided", "max_iterations": 2500},
+        # SIFT on queries scaled to 512 px (K follows): measured on the 7-Scenes development
+        # queries, latency -20 % at the same accuracy (fewer, steadier keypoints)
+        "localize": {"max_image_side": 512},
     },
 }
 # The embedded demo map (`make serve`, the Docker image): the fast preset with its matcher

@@ -1,0 +1,108 @@
+"""Benchmark: recall of true 2D-3D matches at each query stage (shortlist, coarse tree,
+forest p > 0.5, two-way best, pose inliers).
+
+    .venv/bin/python bench/bench_recall.py MAP_DIR [MAP_DIR ...] --scene SCENE \
+        [--split query] [--every 1] [--out bench/results/recall.json]
+
+True matches of a query image are built exactly like the training positives, with the
+query's ground-truth pose: 3D keypoints projected into the image, Depth Block Filtering
+against the scene's cloud, one-to-one pairing with the query's SIFT keypoints within
+alpha px. A stage's recall is the fraction of true matches that survive it; precision is the
+fraction of its surviving pairs that are true matches. The paper preset has no shortlist
+(recall 1 by construction).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from core.features2d import extract_2d
+from core.mapio import Map, load_map
+from core.matcher import two_way_best
+from core.pose import estimate_pose
+from core.scenes import load_image, read_scene
+from core.trainingset import pairs_for_image
+
+STAGES = ("shortlist", "coarse", "forest", "two_way", "inliers")
+
+
+def stage_pairs(m: Map, f2d, camera) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
+    """Pair keys i2 * N3 + i3 surviving each stage."""
+    cfg = m.resolved_config
+    n3 = m.n_keypoints
+    out: dict[str, np.ndarray] = {}
+    d2, d3 = f2d.descriptors, m.descriptors
+    if cfg["candidates"]["enabled"] and m.candidates is not None:
+        c2, c3 = m.candidates.search(d2, int(cfg["candidates"]["k"]),
+                                     int(cfg["candidates"]["ef_search"]))
+        out["shortlist"] = c2 * n3 + c3
+        keep = m.matcher.coarse.predict_pairs(d2, d3, c2, c3) > 0.5
+        i2, i3 = c2[keep], c3[keep]
+    else:
+        i2, i3 = m.matcher.coarse.product_positive(d2, d3)
+    out["coarse"] = i2 * n3 + i3
+    p = m.matcher.fine.predict_pairs(d2, d3, i2, i3, cut=0.5)
+    keep = p > float(cfg["localize"]["min_probability"])
+    i2, i3, p = i2[keep], i3[keep], p[keep]
+    out["forest"] = i2 * n3 + i3
+    b = two_way_best(i2, i3, p)
+    i2, i3, p = i2[b], i3[b], p[b]
+    out["two_way"] = i2 * n3 + i3
+    est = estimate_pose(f2d.keypoints[i2], m.xyz[i3], camera, cfg["pose"], prior=p) \
+        if len(i2) >= 4 else None
+    out["inliers"] = (i2 * n3 + i3)[est.inliers] if est is not None else np.zeros(0, np.int64)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("maps", nargs="+")
+    ap.add_argument("--scene", required=True)
+    ap.add_argument("--split", default="query")
+    ap.add_argument("--every", type=int, default=1, help="use every n-th query")
+    ap.add_argument("--out", default="bench/results/recall.json")
+    a = ap.parse_args()
+    scene = read_scene(a.scene)
+    queries = scene.split(a.split)[:: max(1, a.every)]
+    if not queries:
+        sys.exit(f"the scene has no images in split {a.split!r}")
+    cloud = scene.load_cloud().xyz
+    results: dict[str, dict] = {"scene": a.scene, "queries": len(queries), "maps": {}}
+    for md in a.maps:
+        m = load_map(md)
+        cfg = m.resolved_config
+        n_true, hit = 0, {s: 0 for s in STAGES}
+        n_pairs = {s: 0 for s in STAGES}
+        for im in queries:
+            f2d = extract_2d(load_image(im.path), cfg["features2d"])
+            truth = pairs_for_image(im.camera, im.cam_from_world, cloud, m.xyz, f2d.keypoints,
+                                    cfg["trainingset"])
+            true_keys = truth.kp2d * m.n_keypoints + truth.kp3d
+            n_true += len(true_keys)
+            for s, keys in stage_pairs(m, f2d, im.camera).items():
+                hit[s] += int(np.isin(true_keys, keys).sum())
+                n_pairs[s] += len(keys)
+        res = {s: {"recall": hit[s] / max(n_true, 1),
+                   "precision": hit[s] / max(n_pairs[s], 1),
+                   "pairs_per_query": n_pairs[s] / len(queries)} for s in hit if n_pairs[s]}
+        results["maps"][m.map_id] = {"preset": m.meta.get("preset"),
+                                     "true_matches_per_query": n_true / len(queries),
+                                     "stages": res}
+        print(f"{m.map_id} ({m.meta.get('preset')}): {n_true / len(queries):.0f} true matches "
+              "per query")
+        for s, r in res.items():
+            print(f"  {s:<10} recall {r['recall']:6.3f}  precision {r['precision']:6.3f}  "
+                  f"pairs/query {r['pairs_per_query']:10.0f}")
+    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.out).write_text(json.dumps(results, indent=1))
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
