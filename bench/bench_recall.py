@@ -7,9 +7,12 @@ forest p > 0.5, two-way best, pose inliers).
 True matches of a query image are built exactly like the training positives, with the
 query's ground-truth pose: 3D keypoints projected into the image, Depth Block Filtering
 against the scene's cloud, one-to-one pairing with the query's SIFT keypoints within
-alpha px. A stage's recall is the fraction of true matches that survive it; precision is the
-fraction of its surviving pairs that are true matches. The paper preset has no shortlist
-(recall 1 by construction).
+alpha px (at the resolution the preset localizes at). Caveat on 7-Scenes: the ground-truth
+colour poses carry a ~1 deg registration bias (see README), several pixels, comparable to
+alpha, so many "true" pairs are not the same image feature and recall is understated for
+every preset alike. A stage's recall is the fraction of true matches that survive it;
+precision is the fraction of its surviving pairs that are true matches. The paper preset has
+no shortlist (recall 1 by construction).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from core.features2d import extract_2d
+from core.localize import scale_query
 from core.mapio import Map, load_map
 from core.matcher import two_way_best
 from core.pose import estimate_pose
@@ -79,12 +83,14 @@ def main() -> int:
         n_true, hit = 0, {s: 0 for s in STAGES}
         n_pairs = {s: 0 for s in STAGES}
         for im in queries:
-            f2d = extract_2d(load_image(im.path), cfg["features2d"])
-            truth = pairs_for_image(im.camera, im.cam_from_world, cloud, m.xyz, f2d.keypoints,
+            image, camera = scale_query(load_image(im.path), im.camera,
+                                        int(cfg["localize"]["max_image_side"]))
+            f2d = extract_2d(image, cfg["features2d"])
+            truth = pairs_for_image(camera, im.cam_from_world, cloud, m.xyz, f2d.keypoints,
                                     cfg["trainingset"])
             true_keys = truth.kp2d * m.n_keypoints + truth.kp3d
             n_true += len(true_keys)
-            for s, keys in stage_pairs(m, f2d, im.camera).items():
+            for s, keys in stage_pairs(m, f2d, camera).items():
                 hit[s] += int(np.isin(true_keys, keys).sum())
                 n_pairs[s] += len(keys)
         res = {s: {"recall": hit[s] / max(n_true, 1),

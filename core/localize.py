@@ -57,7 +57,8 @@ class LocalizationResult:
         }
 
 
-def _scaled(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
+def scale_query(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
+    """Downscale an image whose longer side exceeds ``max_side`` px (0 = never), with K."""
     h, w = image.shape[:2]
     s = max_side / max(h, w) if max_side and max(h, w) > max_side else 1.0
     if s == 1.0:
@@ -92,7 +93,7 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         t["total"] = (now - t_start) * 1e3
         t0 = now
 
-    image, camera = _scaled(image, camera, int(lcfg["max_image_side"]))
+    image, camera = scale_query(image, camera, int(lcfg["max_image_side"]))
     f2d = extract_2d(image, cfg["features2d"])
     lap("features2d")
     n_kp = len(f2d)
