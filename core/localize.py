@@ -40,7 +40,7 @@ class LocalizationResult:
     confidence: float
     reason: str | None
     timings_ms: dict[str, float] = field(default_factory=dict)
-    inlier_points2d: np.ndarray | None = None  # (I, 2) pixels
+    inlier_points2d: np.ndarray | None = None  # (I, 2) pixels of the input image
     inlier_points3d: np.ndarray | None = None  # (I, 3) metres
 
     def to_dict(self) -> dict[str, Any]:
@@ -93,6 +93,7 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         t["total"] = (now - t_start) * 1e3
         t0 = now
 
+    full_camera = camera
     image, camera = scale_query(image, camera, int(lcfg["max_image_side"]))
     f2d = extract_2d(image, cfg["features2d"])
     lap("features2d")
@@ -124,6 +125,9 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
     if est is None:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   "no pose consistent with enough matches", t)
+    # inlier pixels in the caller's image, not the downscaled one: x = (x' + 0.5) / s - 0.5
+    s = full_camera.fx / camera.fx
+    inl2d = (pts2d[est.inliers] + 0.5) * s - 0.5
     return LocalizationResult(
         True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
-        pose_confidence(est, n_match), None, t, pts2d[est.inliers], pts3d[est.inliers])
+        pose_confidence(est, n_match), None, t, inl2d, pts3d[est.inliers])

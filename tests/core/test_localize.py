@@ -7,7 +7,7 @@ import pytest
 
 from core.errors import InvalidInputError
 from core.evaluate import evaluate
-from core.geometry import Camera
+from core.geometry import Camera, project
 from core.localize import localize_image
 from core.mapbuild import build_map
 from core.mapio import load_map
@@ -51,6 +51,20 @@ def test_paper_mode_exhaustive_matching_localizes(small_map):
     assert res.num_scored_pairs > 0
     dp, dr = pose_errors(im.cam_from_world, res.cam_from_world)
     assert dp < 0.05 and dr < 1.0
+
+
+@pytest.mark.parametrize("max_side", [0, 480])
+def test_inlier_pixels_are_in_the_input_image(small_map, max_side):
+    # with downscaled SIFT (max_image_side) the pose and inlier pixels still refer to the
+    # caller's image and intrinsics
+    scene, map_dir = small_map
+    im = read_scene(scene).split("query")[0]
+    res = localize_image(load_map(map_dir), load_image(im.path), im.camera,
+                         {"localize": {"max_image_side": max_side}})
+    assert res.success and res.inlier_points2d is not None and res.inlier_points3d is not None
+    uv, _ = project(im.camera.K, im.cam_from_world, res.inlier_points3d)
+    assert np.median(np.linalg.norm(uv - res.inlier_points2d, axis=1)) < 4.0
+    assert res.inlier_points2d[:, 0].max() > 0.6 * im.camera.width
 
 
 def test_textureless_image_fails_cleanly(small_map):
