@@ -70,6 +70,13 @@ def scale_query(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.nd
     return img, cam
 
 
+def unscale_pixels(xy: np.ndarray, full: Camera, scaled: Camera) -> np.ndarray:
+    """Pixels (N, 2) of the ``scale_query`` copy back in the input image:
+    x = (x' + 0.5) / s - 0.5, the inverse of the mapping above."""
+    s = full.fx / scaled.fx
+    return (xy + 0.5) * s - 0.5
+
+
 def localize_image(m: Map, image: np.ndarray, camera: Camera,
                    overrides: Mapping[str, Any] | None = None) -> LocalizationResult:
     """Localize a (H, W, 3) BGR uint8 image whose pinhole intrinsics are ``camera``."""
@@ -125,9 +132,7 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
     if est is None:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   "no pose consistent with enough matches", t)
-    # inlier pixels in the caller's image, not the downscaled one: x = (x' + 0.5) / s - 0.5
-    s = full_camera.fx / camera.fx
-    inl2d = (pts2d[est.inliers] + 0.5) * s - 0.5
+    inl2d = unscale_pixels(pts2d[est.inliers], full_camera, camera)  # the caller's pixels
     return LocalizationResult(
         True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
         pose_confidence(est, n_match), None, t, inl2d, pts3d[est.inliers])
