@@ -36,7 +36,8 @@ STAGES = ("shortlist", "coarse", "forest", "two_way", "inliers")
 
 
 def stage_pairs(m: Map, f2d, camera) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
-    """Pair keys i2 * N3 + i3 surviving each stage."""
+    """Pair keys i2 * N3 + i3 surviving each stage: core.localize.localize_image's steps,
+    spelled out because the intermediate sets are what this measures."""
     cfg = m.resolved_config
     n3 = m.n_keypoints
     out: dict[str, np.ndarray] = {}
@@ -45,8 +46,10 @@ def stage_pairs(m: Map, f2d, camera) -> dict[str, np.ndarray]:  # type: ignore[n
         c2, c3 = m.candidates.search(d2, int(cfg["candidates"]["k"]),
                                      int(cfg["candidates"]["ef_search"]))
         out["shortlist"] = c2 * n3 + c3
-        keep = m.matcher.coarse.predict_pairs(d2, d3, c2, c3) > 0.5
-        i2, i3 = c2[keep], c3[keep]
+        i2, i3 = c2, c3
+        if cfg["localize"]["coarse_on_candidates"]:  # as DescriptorMatcher.match_candidates
+            keep = m.matcher.coarse.predict_pairs(d2, d3, c2, c3) > 0.5
+            i2, i3 = c2[keep], c3[keep]
     else:
         i2, i3 = m.matcher.coarse.product_positive(d2, d3)
     out["coarse"] = i2 * n3 + i3
