@@ -4,20 +4,9 @@ Inputs are pixel observations ``points2d`` (N, 2) of world points ``points3d`` (
 seen by a pinhole ``Camera`` (no distortion). The result is ``cam_from_world`` (see
 ``core.geometry``) plus the inlier mask. Methods (explicit registry ``METHODS``):
 
-* ``"mlesac"`` (paper): MLESAC (Torr & Zisserman 2000) with P3P minimal solvers
-  (``poselib.p3p`` on unit bearing vectors). Every P3P solution (up to 4 per sample) is
-  scored by the negative log-likelihood of a mixture model of the 2D reprojection error:
-  inliers isotropic Gaussian with std ``sigma``, outliers uniform over the image area
-  ``v = width * height``, mixing weight ``gamma`` estimated per hypothesis by EM.
-  ``sigma = threshold_px / sqrt(chi2_2(0.95))`` = ``threshold_px / 2.448``: a true inlier's
-  error falls within the threshold with probability 0.95 (2-dof chi-square). Points behind
-  the camera count as outliers. Termination is adaptive: stop after
-  ``log(1 - confidence) / log(1 - w^3)`` samples, ``w`` = inlier ratio of the best model.
-  With ``sampling="guided"`` (Guided-MLESAC, Tordoff & Murray 2005) a match is drawn with
-  probability proportional to its ``prior`` (the forest's match probability minus 0.5, plus
-  ``guided_floor``: measured on 7-Scenes, the inlier rate of matches rises from 11 % at
-  p = 0.5-0.55 to 91 % at p = 0.9-0.95), and ``w`` is the inliers' share of the sampling
-  weight; the scoring is unchanged.
+* ``"mlesac"`` (paper): MLESAC + P3P, uniform or Guided-MLESAC sampling (``core.mlesac``;
+  measured on 7-Scenes, the inlier rate of matches rises from 11 % at forest probability
+  p = 0.5-0.55 to 91 % at p = 0.9-0.95, which guided sampling exploits).
 * ``"poselib"``: PoseLib 2.0.5 LO-RANSAC (``estimate_absolute_pose``) with bundle adjustment.
 * ``"magsac"``: OpenCV USAC with MAGSAC++ scoring (``cv2.solvePnPRansac`` with ``UsacParams``).
 
@@ -42,6 +31,13 @@ import poselib
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose, check_array
+from core.mlesac import (
+    MIN_DEPTH,
+    mlesac,
+    mlesac_negative_log_likelihood,
+    sigma_from_threshold,
+    sq_errors,
+)
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "method": "mlesac",  # "mlesac" (paper: MLESAC + P3P) | "poselib" (LO-RANSAC) | "magsac"
@@ -56,12 +52,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "seed": 0,  # RNG seed for the sampler (all methods)
 }
 
-CHI2_2DOF_95 = 5.991464547107979  # 95% quantile of chi-square with 2 dof
-EM_ITERATIONS = 5  # EM steps for the MLESAC mixing weight, per hypothesis
 REFINE_ROUNDS = 3  # LM + inlier re-selection rounds
-_SPARSE_CUTOFF = 80.0  # e^2 / sigma^2 beyond which a point's inlier density is taken as 0
-_MIN_DEPTH = 1e-6  # metres; smaller camera depth = behind the camera
-_BATCH_ELEMENTS = 1_500_000  # max (hypotheses x points) scored in one vectorised batch
 
 
 @dataclass(frozen=True)
@@ -82,143 +73,6 @@ class PoseEstimate:
     score: float
 
 
-def sigma_from_threshold(threshold_px: float) -> float:
-    """MLESAC inlier noise std (px) such that P(inlier error < threshold) = 0.95."""
-    return float(threshold_px) / math.sqrt(CHI2_2DOF_95)
-
-
-def mlesac_negative_log_likelihood(sq_errors: np.ndarray, valid: np.ndarray, sigma: float,
-                                   area: float, em_iterations: int = EM_ITERATIONS
-                                   ) -> tuple[np.ndarray, np.ndarray]:
-    """MLESAC mixture negative log-likelihood, vectorised over hypotheses.
-
-    ``sq_errors`` (..., N) squared 2D reprojection errors (px^2) of one or more hypotheses;
-    ``valid`` (..., N) bool, False for points behind the camera (pure outliers); ``sigma`` (px)
-    inlier std; ``area`` (px^2) outlier support. Likelihood per point:
-    ``gamma * exp(-e^2 / (2 sigma^2)) / (2 pi sigma^2) + (1 - gamma) / area``, with ``gamma``
-    found by ``em_iterations`` EM steps from 0.5. Returns (nll (...), gamma (...)).
-    """
-    e2 = np.asarray(sq_errors, dtype=np.float64)
-    shape, n = e2.shape[:-1], e2.shape[-1]
-    e2f = e2.reshape(-1, n)
-    m = len(e2f)
-    # Sparse evaluation: with L = p_in / p_out, log p_i = -log(area) + log(gamma L + 1 - gamma).
-    # Points with e^2 > 80 sigma^2 have L < exp(-40) * area / (2 pi sigma^2), i.e. are treated as
-    # exact outliers (L = 0); this keeps the cost ~ number of plausible inliers per hypothesis.
-    rows, cols = np.nonzero(np.broadcast_to(valid, e2.shape).reshape(-1, n)
-                            & (e2f < _SPARSE_CUTOFF * sigma**2))
-    lr = np.exp(-0.5 / sigma**2 * e2f[rows, cols]) * (area / (2.0 * np.pi * sigma**2))
-    gamma = np.full(m, 0.5)
-    for _ in range(em_iterations):
-        g = gamma[rows] * lr
-        gamma = np.bincount(rows, g / (g + 1.0 - gamma[rows]), minlength=m) / n
-    gamma = np.minimum(gamma, 1.0 - 1e-12)
-    count = np.bincount(rows, minlength=m)
-    loglik = (n - count) * np.log1p(-gamma) + np.bincount(
-        rows, np.log(gamma[rows] * lr + 1.0 - gamma[rows]), minlength=m)
-    nll = n * math.log(area) - loglik
-    return nll.reshape(shape), gamma.reshape(shape)
-
-
-def _sq_errors(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray, camera: Camera
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """Hypotheses R (M, 3, 3), t (M, 3) -> squared px errors (M, N) and in-front mask (M, N)."""
-    P = camera.K @ np.concatenate([R, t[:, :, None]], axis=2)  # (M, 3, 4) = K [R | t]
-    Xh = np.ascontiguousarray(np.column_stack([X, np.ones(len(X))]).T)  # (4, N)
-    z = P[:, 2] @ Xh  # (M, N) camera depth (third row of K is [0, 0, 1])
-    valid = z > _MIN_DEPTH
-    zi = 1.0 / np.where(valid, z, 1.0)
-    du = (P[:, 0] @ Xh) * zi - uv[:, 0]
-    dv = (P[:, 1] @ Xh) * zi - uv[:, 1]
-    e2 = np.where(valid, du * du + dv * dv, np.inf)
-    return e2, valid
-
-
-def _sample_triplets(rng: np.random.Generator, n: int, size: int) -> np.ndarray:
-    """(size, 3) uniformly random triplets of distinct indices in [0, n)."""
-    a = rng.integers(0, n, size)
-    b = rng.integers(0, n - 1, size)
-    b += b >= a
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    c = rng.integers(0, n - 2, size)
-    c += c >= lo
-    c += c >= hi
-    return np.stack([a, b, c], axis=1)
-
-
-def _needed_samples(inlier_ratio: float, confidence: float) -> float:
-    """Samples for ``confidence`` of drawing one all-inlier triplet at ``inlier_ratio``."""
-    w3 = inlier_ratio**3
-    if w3 >= 1.0:
-        return 0.0
-    if w3 <= 0.0:
-        return math.inf
-    return math.log(1.0 - confidence) / math.log(1.0 - w3)
-
-
-def _sample_weighted(rng: np.random.Generator, cdf: np.ndarray, size: int) -> np.ndarray:
-    """(<= size, 3) triplets of distinct indices drawn with probabilities given by ``cdf``
-    (normalised cumulative weights); rows with a repeated index are redrawn a few times."""
-    out = np.zeros((0, 3), np.int64)
-    for _ in range(8):
-        need = size - len(out)
-        if need <= 0:
-            break
-        idx = np.searchsorted(cdf, rng.random((2 * need, 3)) * cdf[-1], side="right")
-        idx = np.minimum(idx, len(cdf) - 1)
-        ok = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
-        out = np.vstack([out, idx[ok][:need]])
-    return out
-
-
-def _mlesac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
-            prior: np.ndarray | None = None) -> tuple[Pose, int] | None:
-    """MLESAC + P3P; returns (best hypothesis, minimal samples drawn) or None."""
-    n = len(uv)
-    thr2 = float(cfg["threshold_px"]) ** 2
-    sigma = sigma_from_threshold(cfg["threshold_px"])
-    area = float(camera.width * camera.height)
-    rays = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx,
-                            (uv[:, 1] - camera.cy) / camera.fy, np.ones(n)])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    rng = np.random.default_rng(cfg["seed"])
-    max_it, min_it = int(cfg["max_iterations"]), int(cfg["min_iterations"])
-    batch = max(1, min(64, _BATCH_ELEMENTS // (4 * n)))
-    q = None
-    if cfg["sampling"] == "guided" and prior is not None:
-        q = np.maximum(np.asarray(prior, np.float64) - 0.5, 0.0) + float(cfg["guided_floor"])
-        q /= q.sum()
-        cdf = np.cumsum(q)
-    best: tuple[float, np.ndarray, np.ndarray] | None = None
-    needed, it = math.inf, 0
-    while it < max_it and (it < min_it or it < needed):
-        target = min(float(max_it), max(float(min_it), needed))  # no overshoot past the need
-        size = min(batch, max(1, math.ceil(target) - it))
-        Rs, ts = [], []
-        samples = _sample_triplets(rng, n, size) if q is None else _sample_weighted(rng, cdf, size)
-        for idx in samples:
-            for sol in poselib.p3p(rays[idx], X[idx]):
-                Rs.append(sol.R)
-                ts.append(sol.t)
-        it += size
-        if not Rs:
-            continue
-        R, t = np.asarray(Rs), np.asarray(ts)
-        finite = np.isfinite(R).all(axis=(1, 2)) & np.isfinite(t).all(axis=1)
-        R, t = R[finite], t[finite]
-        if len(R) == 0:
-            continue
-        e2, valid = _sq_errors(R, t, uv, X, camera)
-        nll, _ = mlesac_negative_log_likelihood(e2, valid, sigma, area)
-        k = int(np.argmin(nll))
-        if best is None or nll[k] < best[0]:
-            best = (float(nll[k]), R[k], t[k])
-            inl = e2[k] < thr2
-            w = float(np.mean(inl)) if q is None else float(q[inl].sum())
-            needed = _needed_samples(w, float(cfg["confidence"]))
-    if best is None:
-        return None
-    return Pose(best[1].copy(), best[2].copy()), it
 
 
 def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
@@ -262,7 +116,7 @@ def _magsac(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any
 # (points2d, points3d, camera, config, prior) -> (pose, samples drawn); only MLESAC uses prior
 METHODS: dict[str, Callable[[np.ndarray, np.ndarray, Camera, Mapping[str, Any],
                              np.ndarray | None], tuple[Pose, int] | None]] = {
-    "mlesac": _mlesac,
+    "mlesac": mlesac,
     "poselib": _poselib,
     "magsac": _magsac,
 }
@@ -274,7 +128,7 @@ def _residuals(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray, came
     RX = X @ R.T
     Xc = RX + t
     z = Xc[:, 2]
-    valid = z > _MIN_DEPTH
+    valid = z > MIN_DEPTH
     zi = 1.0 / np.where(valid, z, 1.0)
     x, y = Xc[:, 0] * zi, Xc[:, 1] * zi
     r = np.column_stack([camera.fx * x + camera.cx, camera.fy * y + camera.cy]) - uv
@@ -356,7 +210,7 @@ def _check_config(cfg: Mapping[str, Any]) -> None:
 def _select(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float
             ) -> tuple[np.ndarray, np.ndarray]:
     """Inlier mask (N,) (in front, error < thr px) and squared errors (N,) of one pose."""
-    e2, valid = _sq_errors(pose.R[None], pose.t[None], uv, X, camera)
+    e2, valid = sq_errors(pose.R[None], pose.t[None], uv, X, camera)
     return valid[0] & (e2[0] < thr * thr), e2[0]
 
 

@@ -14,9 +14,7 @@ from core.pose import (
     METHODS,
     PoseEstimate,
     estimate_pose,
-    mlesac_negative_log_likelihood,
     pose_confidence,
-    sigma_from_threshold,
 )
 
 CAM = Camera(fx=525.0, fy=525.0, cx=319.5, cy=239.5, width=640, height=480)
@@ -92,33 +90,6 @@ def test_mlesac_is_deterministic_and_adaptive() -> None:
     assert 100 <= a.iterations < 200
     c = estimate_pose(uv, X, CAM, {"min_iterations": 0, "max_iterations": 20})
     assert c is None or c.iterations <= 20
-
-
-def test_mlesac_likelihood_is_not_inlier_counting() -> None:
-    sigma, area = sigma_from_threshold(8.0), 640.0 * 480.0
-    outliers = np.full(50, 1e4)  # same 50 outliers for both hypotheses
-    tight = np.concatenate([np.full(50, 0.5**2), outliers])
-    loose = np.concatenate([np.full(50, 6.0**2), outliers])  # still < 8 px: same inlier count
-    valid = np.ones(100, bool)
-    assert np.sum(tight < 64) == np.sum(loose < 64)
-    nll, gamma = mlesac_negative_log_likelihood(np.stack([tight, loose]), valid, sigma, area)
-    assert nll.shape == (2,) and gamma.shape == (2,)
-    assert nll[0] < nll[1]
-    assert 0.4 < gamma[0] < 0.6  # EM finds the 50 % mixing weight
-    # points behind the camera are outliers whatever their error
-    nll_behind, _ = mlesac_negative_log_likelihood(tight, np.arange(100) >= 10, sigma, area)
-    assert nll_behind > nll[0]
-
-
-def test_mlesac_picks_better_hypothesis_than_count() -> None:
-    """More inliers with small errors beat a hypothesis with the same count and big errors."""
-    sigma, area = 2.0, 1e5
-    e_a = np.array([0.1, 0.1, 0.1, 1e3, 1e3]) ** 2
-    e_b = np.array([3.5, 3.5, 3.5, 1e3, 1e3]) ** 2
-    nll, _ = mlesac_negative_log_likelihood(np.stack([e_a, e_b]), np.ones((2, 5), bool),
-                                            sigma, area)
-    assert nll[0] < nll[1]
-
 
 @pytest.mark.parametrize("method", sorted(METHODS))
 def test_too_few_points_or_all_outliers_returns_none(method: str) -> None:
