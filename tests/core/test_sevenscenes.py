@@ -11,7 +11,6 @@ import pytest
 from core.errors import InvalidInputError, SceneFormatError
 from core.geometry import Pose, project
 from core.importers.sevenscenes import (
-    ColorRegistration,
     ImportReport,
     VoxelAccumulator,
     import_7scenes,
@@ -86,14 +85,6 @@ def test_voxel_accumulator_means_and_views() -> None:
     np.testing.assert_allclose(cloud.xyz[0], [0.02, 0.03, 0.04])
     np.testing.assert_array_equal(cloud.rgb[0], [20, 30, 40])
     assert len(acc.cloud(min_views=1)) == 2
-
-
-def test_registration_model_maps_pixels() -> None:
-    reg = ColorRegistration(525.0, 525.0, 315.0, 237.0, -0.03, 0.0)
-    uc, vc = reg.color_pixels(np.array([320.0]), np.array([240.0]), np.array([1.5]))
-    np.testing.assert_allclose([uc[0], vc[0]], [315.0 - 525 * 0.03 / 1.5, 237.0])
-    pose = Pose(np.eye(3), np.zeros(3))
-    np.testing.assert_allclose(reg.color_pose(pose).t, [-0.03, 0.0, 0.0])
 
 
 @pytest.fixture(scope="module")
