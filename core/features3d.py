@@ -11,11 +11,11 @@ sigma = min_scale * 2^(octave + (s - 1) / n), DoG of adjacent levels, extrema ov
 and adjacent scales above a contrast) computed on dense voxel grids: octave o averages
 the cloud into cells of h = max(voxel_size, min_scale / 2) * 2^o, splats them
 trilinearly, blurs with cascaded separable Gaussians (exactly tiled into blocks) and reads
-back (no per-point loops; cost ~ occupied volume). Two tests that PCL lacks drop what image
-SIFT would not report: Lowe's edge test, and extrema at cloud borders and holes, where the
-normalised average makes spurious DoG extrema (~80 % of the raw extrema of a real 7-Scenes
-kitchen cloud). Keypoints are snapped to the nearest cloud point; near-duplicates (octaves,
-channels) within 1.5 voxels are merged.
+back (``core.scalespace``; no per-point loops; cost ~ occupied volume). Two tests that PCL
+lacks drop what image SIFT would not report: Lowe's edge test, and extrema at cloud borders
+and holes, where the normalised average makes spurious DoG extrema (~80 % of the raw
+extrema of a real 7-Scenes kitchen cloud). Keypoints are snapped to the nearest cloud
+point; near-duplicates (octaves, channels) within 1.5 voxels are merged.
 
 The default channel is intensity. On the fused redkitchen cloud (1.05 M points) intensity
 keypoints fall within 5 px of an image SIFT keypoint 1.6x as often as random cloud points
@@ -24,15 +24,14 @@ do; curvature keypoints (PCL's choice for clouds without colour) only 1.1x, "bot
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 from scipy.spatial import cKDTree
 
-from core import rift
+from core import rift, scalespace
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.pointcloud import CHUNK as _CHUNK
@@ -72,7 +71,6 @@ DEFAULT_CONFIG: dict[str, Any] = {
 }
 
 _K_LOCAL = 64        # cap for extremum / Harris neighbourhoods
-_MAX_CELLS = 1 << 26  # voxels per dense block of the scale space (256 MB of float32)
 _DEDUPE = 1.5        # keypoints closer than this many voxel sizes are merged
 
 
@@ -140,29 +138,6 @@ def _check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
     return pts, col
 
 
-def _cells(xyz: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel cells of size h: cell of each point (N,) in 0..M-1, and counts (M,)."""
-    q = np.floor(xyz / h).astype(np.int64)
-    q -= q.min(axis=0)
-    dims = q.max(axis=0) + 1
-    flat = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
-    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
-    return inv.ravel(), cnt
-
-
-def _cell_sums(inv: np.ndarray, m: int, values: np.ndarray) -> np.ndarray:
-    """(M, C) per-cell sums of (N, C) values."""
-    return np.stack([np.bincount(inv, values[:, c], m) for c in range(values.shape[1])], 1)
-
-
-def _voxelize(xyz: np.ndarray, rgb: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel centroids (M, 3) and their mean intensity (M,) in [0, 1]."""
-    inv, cnt = _cells(xyz, h)
-    inten = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
-    sums = _cell_sums(inv, cnt.size, np.column_stack([xyz, inten])) / cnt[:, None]
-    return sums[:, :3], sums[:, 3]
-
-
 def _normals_curvature(xyz: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """PCA over <= 30 nearest points within radius: unit normals (N, 3), unoriented, and
     surface variation l0 / (l0 + l1 + l2) (N,) in [0, 1/3]."""
@@ -174,76 +149,6 @@ def _normals_curvature(xyz: np.ndarray, radius: float) -> tuple[np.ndarray, np.n
     total = w.sum(axis=1)
     curv = np.where(total > 0, w[:, 0] / np.maximum(total, 1e-300), 0.0)
     return np.ascontiguousarray(v[:, :, 0]), curv
-
-
-def _blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """Split cells base (M, 3) >= 0 into occupied blocks (halved along their longest axis
-    until a block with its halo fits _MAX_CELLS): yields (points inside, points within
-    halo cells of the block)."""
-    edge = base.max(axis=0) + 1
-    while np.prod(edge + 4 * halo) > _MAX_CELLS and edge.max() > 2 * halo:  # + zero padding
-        edge[np.argmax(edge)] = (edge.max() + 1) // 2
-    blk = base // edge
-    dims = tuple(int(v) for v in blk.max(axis=0) + 1)
-    key = np.ravel_multi_index(tuple(blk.T), dims)
-    order = np.argsort(key, kind="stable")
-    ukey, start = np.unique(key[order], return_index=True)
-    stop = np.append(start[1:], len(order))
-    near = np.array([[i // 9 - 1, i // 3 % 3 - 1, i % 3 - 1] for i in range(27)])
-    for k in range(len(ukey)):
-        b = np.array(np.unravel_index(ukey[k], dims))
-        nb = b + near
-        nb = nb[np.all((nb >= 0) & (nb < dims), axis=1)]
-        keys = np.ravel_multi_index(tuple(nb.T), dims)
-        pos = np.minimum(np.searchsorted(ukey, keys), len(ukey) - 1)
-        pos = pos[ukey[pos] == keys]
-        src = np.concatenate([order[start[p]:stop[p]] for p in pos])
-        inside = np.all((base[src] >= b * edge - halo) & (base[src] < (b + 1) * edge + halo), 1)
-        yield order[start[k]:stop[k]], src[inside]
-
-
-def _smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
-                   sigmas: np.ndarray) -> np.ndarray:
-    """Normalised Gaussian smoothing of point data on dense grids (occupied blocks only).
-
-    pos (M, 3) positions in grid units; counts (M,) weights; sums (M, C) weighted values;
-    sigmas (S,) increasing, in grid units. Points are splatted trilinearly, blurred (cascade
-    of separable Gaussians, truncated at 3 sigma; the two tents' variance 1/3 is taken off)
-    and read back trilinearly. Returns (S, M, C) float32 estimates of
-    sum_j G(p_i - p_j) sums_j / sum_j G(p_i - p_j) counts_j.
-    """
-    m, c = sums.shape
-    out = np.empty((len(sigmas), m, c), np.float32)
-    var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
-    steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
-    reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
-    pos = pos - pos.min(axis=0)
-    base = np.floor(pos).astype(np.int64)
-    frac, vals = pos - base, np.column_stack([counts, sums])
-    corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
-
-    def taps(idx: np.ndarray, origin: np.ndarray, shape: tuple[int, ...]
-             ) -> tuple[np.ndarray, np.ndarray]:
-        """Flat grid indices (n, 8) and trilinear weights (n, 8) of points idx."""
-        f = frac[idx, None, :]
-        w = np.prod(np.where(corner[None] == 1, f, 1.0 - f), axis=2)
-        cell = (base[idx, None, :] - origin + corner[None]).reshape(-1, 3)
-        return np.ravel_multi_index(tuple(cell.T), shape).reshape(-1, 8), w
-
-    for dst, src in _blocks(base, reach + 2):
-        # zero padding by the reach keeps what the cascade spreads outwards: exact blur
-        origin = base[src].min(axis=0) - reach
-        shape = tuple(int(v) for v in base[src].max(axis=0) - origin + 2 + reach)
-        fs, ws = taps(src, origin, shape)
-        fd, wd = taps(dst, origin, shape)
-        grids = [np.bincount(fs.ravel(), (ws * vals[src, g, None]).ravel(), int(np.prod(shape)))
-                 .astype(np.float32).reshape(shape) for g in range(c + 1)]
-        for s, step in enumerate(steps):
-            for g in grids:  # in place (ndimage filters line by line through a buffer)
-                gaussian_filter(g, step, output=g, mode="constant", truncate=3.0)
-            got = [(g.ravel()[fd] * wd).sum(axis=1) for g in grids]
-            out[s, dst] = np.column_stack(got[1:]) / got[0][:, None]
-    return out
 
 
 def _verify(tree: cKDTree, ctr: np.ndarray, f: np.ndarray, idx: np.ndarray, sigma: float,
@@ -305,12 +210,13 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
     found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
     for o in range(int(sc["n_octaves"])):
         base, h = first * 2.0 ** o, max(voxel, first / 2.0) * 2.0 ** o
-        inv, cnt = _cells(xyz, h)
+        inv, cnt = scalespace.cells(xyz, h)
         if cnt.size < 25:  # as PCL: stop when the octave has too few points
             break
-        ctr = _cell_sums(inv, cnt.size, xyz) / cnt[:, None]
+        ctr = scalespace.cell_sums(inv, cnt.size, xyz) / cnt[:, None]
         sigmas = base * 2.0 ** ((np.arange(n + 3) - 1.0) / n)
-        level = _smooth_points(ctr / h, cnt, _cell_sums(inv, cnt.size, vals), sigmas / h)
+        level = scalespace.smooth_points(ctr / h, cnt, scalespace.cell_sums(inv, cnt.size, vals),
+                                         sigmas / h)
         dog = np.diff(level, axis=0)
         tree = cKDTree(ctr)
         for ch, (_, thr) in enumerate(channels):
@@ -388,7 +294,7 @@ def detect_keypoints(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     response (K,) float32, strongest first."""
     cfg = _config(config)
     pts, col = _check_cloud(xyz, rgb)
-    vx, inten = _voxelize(pts, col, float(cfg["voxel_size"]))
+    vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))
     normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
     return _detect(vx, inten, normals, curv, cfg)
 
@@ -414,7 +320,7 @@ def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | Non
     cfg = _config(config)
     pts, col = _check_cloud(xyz, rgb)
     say("voxel downsampling", 0.0)
-    vx, inten = _voxelize(pts, col, float(cfg["voxel_size"]))
+    vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))
     say("normals", 0.02)
     normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
     say(f"{cfg['detector']} keypoints", 0.12)

@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from core import features3d as f3
+from core import scalespace
 from core.errors import InvalidInputError
 
 VOXEL = 0.005
@@ -115,7 +116,7 @@ def test_scale_space_tiling_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
     R, _ = random_motion(5)
     xyz = xyz @ R.T
     kp_one = f3.detect_keypoints(xyz, rgb, CFG)
-    monkeypatch.setattr(f3, "_MAX_CELLS", 40 ** 3)  # many small blocks instead of one
+    monkeypatch.setattr(scalespace, "MAX_CELLS", 40 ** 3)  # many small blocks instead of one
     kp_many = f3.detect_keypoints(xyz, rgb, CFG)
     for a, b in zip(kp_one, kp_many, strict=True):
         np.testing.assert_array_equal(a, b)
@@ -123,7 +124,7 @@ def test_scale_space_tiling_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def _rift(xyz: np.ndarray, rgb: np.ndarray, kp: np.ndarray) -> np.ndarray:
     """RIFT at kp as extract_3d computes it: voxelised cloud, PCA normals."""
-    vx, inten = f3._voxelize(xyz, rgb, VOXEL)
+    vx, inten = scalespace.voxelize(xyz, rgb, VOXEL)
     normals, _ = f3._normals_curvature(vx, CFG["normal_radius"])
     return f3.describe_rift(vx, inten, normals, kp, CFG)
 
@@ -147,7 +148,7 @@ def test_rift_is_rotation_invariant(kind: str) -> None:
 
 def test_rift_is_exactly_invariant_without_resampling() -> None:
     xyz, rgb = noise_plane(seed=3, size=0.3)
-    vx, inten = f3._voxelize(xyz, rgb, VOXEL)
+    vx, inten = scalespace.voxelize(xyz, rgb, VOXEL)
     normals, _ = f3._normals_curvature(vx, CFG["normal_radius"])
     kp = vx[::997]
     R, t = random_motion(11)

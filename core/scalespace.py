@@ -1,0 +1,120 @@
+"""Voxel grids and Gaussian scale space of point data (used by ``core.features3d``).
+
+Points are binned into cubic voxel cells (``cells``, ``cell_sums``, ``voxelize``) and
+per-point values are smoothed with Gaussians on dense grids that cover only the occupied
+part of space, tiled into blocks of at most ``MAX_CELLS`` voxels (``blocks``,
+``smooth_points``); the tiling is exact, so results do not depend on the block size.
+Lengths are metres unless a docstring says grid units (one unit = one voxel edge).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+MAX_CELLS = 1 << 26  # voxels per dense block of the scale space (256 MB of float32)
+
+
+def cells(xyz: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel cells of edge h metres of points xyz (N, 3) metres.
+
+    Returns the cell of each point (N,) int64 in 0..M-1 (cells ordered by their grid
+    index, x slowest) and the number of points per occupied cell (M,) int64.
+    """
+    q = np.floor(xyz / h).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    flat = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, inv, cnt = np.unique(flat, return_inverse=True, return_counts=True)
+    return inv.ravel(), cnt
+
+
+def cell_sums(inv: np.ndarray, m: int, values: np.ndarray) -> np.ndarray:
+    """Per-cell sums (M, C) float64 of values (N, C), given the cell inv (N,) in 0..m-1 of
+    each row (as returned by ``cells``) and the number of cells m."""
+    return np.stack([np.bincount(inv, values[:, c], m) for c in range(values.shape[1])], 1)
+
+
+def voxelize(xyz: np.ndarray, rgb: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel averaging of a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8) into cells
+    of edge h metres: centroids (M, 3) float64 metres and their mean intensity
+    0.299 R + 0.587 G + 0.114 B (M,) float64 in [0, 1]."""
+    inv, cnt = cells(xyz, h)
+    inten = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
+    sums = cell_sums(inv, cnt.size, np.column_stack([xyz, inten])) / cnt[:, None]
+    return sums[:, :3], sums[:, 3]
+
+
+def blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Tile integer grid cells base (M, 3) >= 0 (grid units) into occupied blocks.
+
+    The grid is halved along its longest axis until a block grown by its halo (and zero
+    padding) fits ``MAX_CELLS`` voxels. Yields, per occupied block, the indices into base
+    of the points inside it and of the points within halo cells of it (a superset).
+    """
+    edge = base.max(axis=0) + 1
+    while np.prod(edge + 4 * halo) > MAX_CELLS and edge.max() > 2 * halo:  # + zero padding
+        edge[np.argmax(edge)] = (edge.max() + 1) // 2
+    blk = base // edge
+    dims = tuple(int(v) for v in blk.max(axis=0) + 1)
+    key = np.ravel_multi_index(tuple(blk.T), dims)
+    order = np.argsort(key, kind="stable")
+    ukey, start = np.unique(key[order], return_index=True)
+    stop = np.append(start[1:], len(order))
+    near = np.array([[i // 9 - 1, i // 3 % 3 - 1, i % 3 - 1] for i in range(27)])
+    for k in range(len(ukey)):
+        b = np.array(np.unravel_index(ukey[k], dims))
+        nb = b + near
+        nb = nb[np.all((nb >= 0) & (nb < dims), axis=1)]
+        keys = np.ravel_multi_index(tuple(nb.T), dims)
+        pos = np.minimum(np.searchsorted(ukey, keys), len(ukey) - 1)
+        pos = pos[ukey[pos] == keys]
+        src = np.concatenate([order[start[p]:stop[p]] for p in pos])
+        inside = np.all((base[src] >= b * edge - halo) & (base[src] < (b + 1) * edge + halo), 1)
+        yield order[start[k]:stop[k]], src[inside]
+
+
+def smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
+                  sigmas: np.ndarray) -> np.ndarray:
+    """Normalised Gaussian smoothing of point data on dense grids (occupied blocks only).
+
+    pos (M, 3) positions in grid units; counts (M,) weights; sums (M, C) weighted values;
+    sigmas (S,) increasing, in grid units. Points are splatted trilinearly, blurred (cascade
+    of separable Gaussians, truncated at 3 sigma; the two tents' variance 1/3 is taken off)
+    and read back trilinearly. Returns (S, M, C) float32 estimates of
+    sum_j G(p_i - p_j) sums_j / sum_j G(p_i - p_j) counts_j.
+    """
+    m, c = sums.shape
+    out = np.empty((len(sigmas), m, c), np.float32)
+    var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
+    steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
+    reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
+    pos = pos - pos.min(axis=0)
+    base = np.floor(pos).astype(np.int64)
+    frac, vals = pos - base, np.column_stack([counts, sums])
+    corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
+
+    def taps(idx: np.ndarray, origin: np.ndarray, shape: tuple[int, ...]
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """Flat grid indices (n, 8) and trilinear weights (n, 8) of points idx."""
+        f = frac[idx, None, :]
+        w = np.prod(np.where(corner[None] == 1, f, 1.0 - f), axis=2)
+        cell = (base[idx, None, :] - origin + corner[None]).reshape(-1, 3)
+        return np.ravel_multi_index(tuple(cell.T), shape).reshape(-1, 8), w
+
+    for dst, src in blocks(base, reach + 2):
+        # zero padding by the reach keeps what the cascade spreads outwards: exact blur
+        origin = base[src].min(axis=0) - reach
+        shape = tuple(int(v) for v in base[src].max(axis=0) - origin + 2 + reach)
+        fs, ws = taps(src, origin, shape)
+        fd, wd = taps(dst, origin, shape)
+        grids = [np.bincount(fs.ravel(), (ws * vals[src, g, None]).ravel(), int(np.prod(shape)))
+                 .astype(np.float32).reshape(shape) for g in range(c + 1)]
+        for s, step in enumerate(steps):
+            for g in grids:  # in place (ndimage filters line by line through a buffer)
+                gaussian_filter(g, step, output=g, mode="constant", truncate=3.0)
+            got = [(g.ravel()[fd] * wd).sum(axis=1) for g in grids]
+            out[s, dst] = np.column_stack(got[1:]) / got[0][:, None]
+    return out
