@@ -77,37 +77,71 @@ def unscale_pixels(xy: np.ndarray, full: Camera, scaled: Camera) -> np.ndarray:
     return (xy + 0.5) * s - 0.5
 
 
-def localize_image(m: Map, image: np.ndarray, camera: Camera,
-                   overrides: Mapping[str, Any] | None = None) -> LocalizationResult:
-    """Localize a (H, W, 3) BGR uint8 image whose pinhole intrinsics are ``camera``."""
+@dataclass(frozen=True)
+class Matches:
+    """The 2D-3D matches of one query image: forest probability > ``min_probability`` and,
+    with ``two_way``, two-way best.
+
+    ``points2d`` (M, 2) px in the image SIFT ran on, whose intrinsics are ``camera`` (a
+    downscaled copy with ``max_image_side``; ``input_camera`` is the caller's), ``points3d``
+    (M, 3) metres, ``probability`` (M,) forest confidence, ``index2d`` / ``index3d`` (M,) into
+    the query's keypoints and the map's 3D keypoints. ``num_keypoints`` SIFT keypoints,
+    ``num_scored_pairs`` pairs the forest scored, ``timings_ms`` per stage so far.
+    """
+
+    points2d: np.ndarray
+    points3d: np.ndarray
+    probability: np.ndarray
+    index2d: np.ndarray
+    index3d: np.ndarray
+    camera: Camera
+    input_camera: Camera
+    num_keypoints: int
+    num_scored_pairs: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Laps:
+    """Per-stage wall times in ms (``timings_ms``), with a running ``total``."""
+
+    def __init__(self) -> None:
+        self.t: dict[str, float] = {}
+        self.t0 = self.start = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.t[name] = (now - self.t0) * 1e3
+        self.t.pop("total", None)
+        self.t["total"] = (now - self.start) * 1e3
+        self.t0 = now
+
+
+def _config(m: Map, overrides: Mapping[str, Any] | None) -> Mapping[str, Any]:
+    # the map's resolved config is shared between requests: read only, merged when overridden
+    return merge_config(m.resolved_config, overrides, "config") if overrides else m.resolved_config
+
+
+def _check_query(image: np.ndarray, camera: Camera) -> None:
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise InvalidInputError("image must be a (H, W[, 3]) uint8 array")
     if (image.shape[1], image.shape[0]) != (camera.width, camera.height):
         raise InvalidInputError(
             f"camera size {camera.width}x{camera.height} differs from the image "
             f"{image.shape[1]}x{image.shape[0]}")
-    # the map's resolved config is shared between requests: read only, merged when overridden
-    cfg = merge_config(m.resolved_config, overrides, "config") if overrides else m.resolved_config
+
+
+def _match(m: Map, image: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
+           lap: _Laps) -> Matches:
     lcfg = cfg["localize"]
-    t: dict[str, float] = {}
-    t0 = t_start = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t0
-        now = time.perf_counter()
-        t[name] = (now - t0) * 1e3
-        t.pop("total", None)
-        t["total"] = (now - t_start) * 1e3
-        t0 = now
-
     full_camera = camera
     image, camera = scale_query(image, camera, int(lcfg["max_image_side"]))
     f2d = extract_2d(image, cfg["features2d"])
     lap("features2d")
     n_kp = len(f2d)
     if n_kp < 4:
-        return LocalizationResult(False, None, n_kp, 0, 0, 0, 0.0,
-                                  "too few image keypoints (textureless or tiny image)", t)
+        empty = np.zeros(0, np.int64)
+        return Matches(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), empty, empty, camera,
+                       full_camera, n_kp, 0, lap.t)
     if cfg["candidates"]["enabled"] and m.candidates is not None:
         c2, c3 = m.candidates.search(f2d.descriptors, int(cfg["candidates"]["k"]),
                                      int(cfg["candidates"]["ef_search"]))
@@ -122,17 +156,41 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         best = two_way_best(i2, i3, p)
         i2, i3, p = i2[best], i3[best], p[best]
     lap("matcher")
-    n_match = len(i2)
+    return Matches(f2d.keypoints[i2], m.xyz[i3], p, i2, i3, camera, full_camera, n_kp,
+                   n_scored, lap.t)
+
+
+def match_image(m: Map, image: np.ndarray, camera: Camera,
+                overrides: Mapping[str, Any] | None = None) -> Matches:
+    """The query steps of ``localize_image`` before the pose: SIFT, shortlist, matcher.
+
+    ``image`` (H, W, 3) BGR uint8 with pinhole intrinsics ``camera``; for evaluations that
+    run the pose stage several times (``core.pose.estimate_pose`` on the matches).
+    """
+    _check_query(image, camera)
+    return _match(m, image, camera, _config(m, overrides), _Laps())
+
+
+def localize_image(m: Map, image: np.ndarray, camera: Camera,
+                   overrides: Mapping[str, Any] | None = None) -> LocalizationResult:
+    """Localize a (H, W, 3) BGR uint8 image whose pinhole intrinsics are ``camera``."""
+    _check_query(image, camera)
+    cfg = _config(m, overrides)
+    lap = _Laps()
+    mt = _match(m, image, camera, cfg, lap)
+    t, n_kp, n_scored, n_match = lap.t, mt.num_keypoints, mt.num_scored_pairs, len(mt.points2d)
+    if n_kp < 4:
+        return LocalizationResult(False, None, n_kp, 0, 0, 0, 0.0,
+                                  "too few image keypoints (textureless or tiny image)", t)
     if n_match < 4:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   f"too few 2D-3D matches ({n_match})", t)
-    pts2d, pts3d = f2d.keypoints[i2], m.xyz[i3]
-    est = estimate_pose(pts2d, pts3d, camera, cfg["pose"], prior=p)
+    est = estimate_pose(mt.points2d, mt.points3d, mt.camera, cfg["pose"], prior=mt.probability)
     lap("pose")
     if est is None:
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   "no pose consistent with enough matches", t)
-    inl2d = unscale_pixels(pts2d[est.inliers], full_camera, camera)  # the caller's pixels
+    inl2d = unscale_pixels(mt.points2d[est.inliers], mt.input_camera, mt.camera)  # caller's px
     return LocalizationResult(
         True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
-        pose_confidence(est, n_match), None, t, inl2d, pts3d[est.inliers])
+        pose_confidence(est, n_match), None, t, inl2d, mt.points3d[est.inliers])

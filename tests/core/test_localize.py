@@ -8,10 +8,11 @@ import pytest
 from core.errors import InvalidInputError
 from core.evaluate import evaluate
 from core.geometry import Camera, project
-from core.localize import localize_image
+from core.localize import localize_image, match_image
 from core.mapbuild import build_map
 from core.mapio import load_map
 from core.metrics import pose_errors
+from core.pose import estimate_pose
 from core.scenes import load_image, read_scene
 from core.synthetic import make_demo_scene
 
@@ -65,6 +66,31 @@ def test_inlier_pixels_are_in_the_input_image(small_map, max_side):
     uv, _ = project(im.camera.K, im.cam_from_world, res.inlier_points3d)
     assert np.median(np.linalg.norm(uv - res.inlier_points2d, axis=1)) < 4.0
     assert res.inlier_points2d[:, 0].max() > 0.6 * im.camera.width
+
+
+def test_match_image_then_pose_is_localize_image(small_map):
+    # the matching steps alone (what evaluations over pose seeds reuse) plus the pose stage
+    # give exactly localize_image's pose; another seed gives another sample of the same pose
+    scene, map_dir = small_map
+    m = load_map(map_dir)
+    im = read_scene(scene).split("query")[1]
+    img = load_image(im.path)
+    ov = {"localize": {"max_image_side": 480}}
+    res = localize_image(m, img, im.camera, ov)
+    mt = match_image(m, img, im.camera, ov)
+    assert mt.camera.width == 480 and mt.input_camera == im.camera
+    assert len(mt.points2d) == res.num_matches and mt.num_keypoints == res.num_keypoints
+    assert np.all(mt.probability > 0.5) and len(np.unique(mt.index3d)) == len(mt.index3d)
+    assert np.allclose(mt.points3d, m.xyz[mt.index3d])
+    cfg = m.resolved_config["pose"]
+    est = estimate_pose(mt.points2d, mt.points3d, mt.camera, cfg, prior=mt.probability)
+    assert est is not None and res.cam_from_world is not None
+    assert np.array_equal(est.cam_from_world.R, res.cam_from_world.R)
+    assert np.array_equal(est.cam_from_world.t, res.cam_from_world.t)
+    other = estimate_pose(mt.points2d, mt.points3d, mt.camera, {**cfg, "seed": 7},
+                          prior=mt.probability)
+    assert other is not None
+    assert pose_errors(est.cam_from_world, other.cam_from_world)[0] < 0.01
 
 
 def test_textureless_image_fails_cleanly(small_map):
