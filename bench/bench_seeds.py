@@ -1,0 +1,147 @@
+"""Benchmark: accuracy averaged over the pose stage's random seeds, paired between maps.
+
+    .venv/bin/python bench/bench_seeds.py MAP_DIR [MAP_DIR ...] --scene SCENE \
+        [--split query] [--every 1] [--seeds 10] [--cache bench/results/matches] \
+        [--out bench/results/seeds.json]
+
+A run of ``bench_localize.py`` is one draw of the robust pose search (MLESAC samples from a
+seeded RNG): with a few dozen queries its median error moves with the seed by about as much
+as presets differ. Here the matches of every query are computed once per map
+(``core.localize.match_image``, cached on disk under ``--cache`` so that an interrupted run of
+the slow paper preset resumes), then the map's pose stage (``core.pose.estimate_pose``, its
+stored config) runs with seeds 0..N-1. Reported per map: median position / rotation and the
+fraction within (5 cm, 5 deg) per seed (the definitions of ``core.metrics.summarize``), their
+mean and spread over seeds; with two or more maps, each map minus the first, averaged over
+seeds, with a 95 % paired bootstrap interval over queries.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.geometry import Camera
+from core.localize import match_image
+from core.mapio import load_map
+from core.metrics import pose_errors
+from core.pose import estimate_pose
+from core.scenes import SceneImage, load_image, read_scene
+
+METRICS = ("median_position_m", "median_rotation_deg", "within_5cm_5deg")
+
+
+def metrics(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """(..., Q) errors -> (..., 3): median position m, median rotation deg (an observed error,
+    as core.metrics), fraction within 5 cm and 5 deg."""
+    med = [np.percentile(v, 50, axis=-1, method="inverted_cdf") for v in (pos, rot)]
+    return np.stack([*med, ((pos <= 0.05) & (rot <= 5.0)).mean(axis=-1)], -1)
+
+
+def cached_matches(map_dir: Path, images: list[SceneImage], cache: Path) -> list[dict]:
+    """Matches per image (arrays + camera), computed once and kept in ``cache``."""
+    key = hashlib.sha256((map_dir / "map.json").read_bytes()).hexdigest()[:12]
+    folder = cache / f"{map_dir.name}-{key}"
+    folder.mkdir(parents=True, exist_ok=True)
+    m = None
+    out = []
+    for i, im in enumerate(images):
+        path = folder / (re.sub(r"[^A-Za-z0-9._-]", "_", im.file) + ".npz")
+        if not path.exists():
+            if m is None:
+                m = load_map(map_dir)
+            t0 = time.perf_counter()
+            mt = match_image(m, load_image(im.path), im.camera)
+            c = mt.camera
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, points2d=mt.points2d, points3d=mt.points3d, probability=mt.probability,
+                     camera=np.array([c.fx, c.fy, c.cx, c.cy, c.width, c.height], float),
+                     seconds=time.perf_counter() - t0)
+            tmp.replace(path)
+            print(f"  {map_dir.name}: matched {i + 1}/{len(images)} {im.file} "
+                  f"({len(mt.points2d)} matches, {time.perf_counter() - t0:.1f} s)", flush=True)
+        with np.load(path) as z:
+            out.append({k: z[k] for k in z.files})
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("maps", nargs="+")
+    ap.add_argument("--scene", required=True)
+    ap.add_argument("--split", default="query")
+    ap.add_argument("--every", type=int, default=1, help="use every n-th image of the split")
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--bootstrap", type=int, default=2000)
+    ap.add_argument("--cache", default="bench/results/matches")
+    ap.add_argument("--out", default="bench/results/seeds.json")
+    a = ap.parse_args()
+    images = read_scene(a.scene).split(a.split)[:: max(1, a.every)]
+    if not images:
+        sys.exit(f"the scene has no images in split {a.split!r}")
+    if a.seeds < 1:
+        sys.exit("--seeds must be at least 1")
+    names, errs, report = [], [], {}
+    for md in map(Path, a.maps):
+        if not (md / "map.json").is_file():
+            sys.exit(f"{md} is not a map directory (no map.json)")
+        matches = cached_matches(md, images, Path(a.cache))
+        pose_cfg = dict(load_map(md).resolved_config["pose"])
+        pos = np.full((a.seeds, len(images)), np.inf)
+        rot = np.full((a.seeds, len(images)), np.inf)
+        for s in range(a.seeds):
+            for q, (im, mt) in enumerate(zip(images, matches, strict=True)):
+                if len(mt["points2d"]) < 4:
+                    continue
+                cam = Camera(*mt["camera"][:4], int(mt["camera"][4]), int(mt["camera"][5]))
+                est = estimate_pose(mt["points2d"], mt["points3d"], cam, {**pose_cfg, "seed": s},
+                                    prior=mt["probability"])
+                pos[s, q], rot[s, q] = pose_errors(im.cam_from_world,
+                                                   est.cam_from_world if est else None)
+        per_seed = metrics(pos, rot)
+        names.append(md.name)
+        errs.append((pos, rot))
+        report[md.name] = {"per_seed": [dict(zip(METRICS, r.tolist(), strict=True))
+                                        for r in per_seed],
+                           "mean": dict(zip(METRICS, per_seed.mean(0).tolist(), strict=True)),
+                           "std": dict(zip(METRICS, per_seed.std(0).tolist(), strict=True)),
+                           "position_error_m": pos.tolist(), "rotation_error_deg": rot.tolist()}
+    print(f"{len(images)} queries, seeds 0..{a.seeds - 1}: mean over seeds (min-max)")
+    print(f"{'map':<24} {'median position':>24} {'median rotation':>24} {'5cm5deg':>20}")
+    for n in names:
+        ps = np.array([[r[k] for k in METRICS] for r in report[n]["per_seed"]])
+        ps[:, [0, 2]] *= 100.0  # cm, %
+        cells = [f"{ps[:, j].mean():.{d}f} ({ps[:, j].min():.{d}f}-{ps[:, j].max():.{d}f}) {u}"
+                 for j, d, u in ((0, 2, "cm"), (1, 3, "deg"), (2, 1, "%"))]
+        print(f"{n:<24} " + " ".join(f"{c:>24}" for c in cells))
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(images), (a.bootstrap, len(images)))
+    diffs = {}
+    for n, (pos, rot) in zip(names[1:], errs[1:], strict=True):
+        p0, r0 = errs[0]
+        d = (metrics(pos, rot) - metrics(p0, r0)).mean(0)
+        boot = (metrics(pos[:, idx], rot[:, idx]) - metrics(p0[:, idx], r0[:, idx])).mean(0)
+        lo, hi = np.nanpercentile(boot, [2.5, 97.5], axis=0)
+        diffs[f"{n} - {names[0]}"] = {k: {"mean": float(d[j]), "ci95": [float(lo[j]), float(hi[j])]}
+                                      for j, k in enumerate(METRICS)}
+        print(f"{n} - {names[0]} (seed-averaged, 95 % paired bootstrap over queries): "
+              f"position {d[0] * 100:+.2f} cm [{lo[0] * 100:+.2f}, {hi[0] * 100:+.2f}], "
+              f"rotation {d[1]:+.3f} deg [{lo[1]:+.3f}, {hi[1]:+.3f}], "
+              f"5cm5deg {d[2] * 100:+.1f} % [{lo[2] * 100:+.1f}, {hi[2] * 100:+.1f}]")
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"scene": a.scene, "split": a.split, "every": a.every,
+                               "files": [im.file for im in images], "seeds": a.seeds,
+                               "maps": report, "differences": diffs}, indent=1))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
