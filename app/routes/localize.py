@@ -70,13 +70,15 @@ async def localize(
     """Localize one undistorted photo with pinhole intrinsics (pixel centres at integer
     coordinates, OpenCV). A photo that cannot be localized gets 200 with ``success: false``
     and a ``reason``. The pose is ``cam_from_world`` (x_cam = R x_world + t) with OpenCV camera
-    axes; ``arkit_world_from_camera`` gives the same pose in the ARKit/ARCore convention."""
+    axes; ``arkit_world_from_camera`` gives the same pose in the ARKit/ARCore convention.
+    The photo is decoded as displayed (a JPEG's EXIF orientation is applied), and the
+    intrinsics, width and height refer to that image."""
     limit = state.settings.max_image_bytes
     data = await image.read(limit + 1)
     if len(data) > limit:
         raise PayloadTooLargeError(f"image is larger than the limit of {limit} bytes",
                                    max_bytes=limit)
-    inspect(data, state.settings.max_image_pixels)
+    info = inspect(data, state.settings.max_image_pixels)
     m = resolve_map(state, map_id)
     t_submit = time.perf_counter()
     timings: dict[str, float] = {}
@@ -86,11 +88,20 @@ async def localize(
         timings["queue"] = (t0 - t_submit) * 1e3
         img = decode_image(data)
         h, w = img.shape[:2]
+        # EXIF orientation turned the stored pixels: say so, it is the likely cause of a mismatch
+        turned = ("" if (w, h) == (info.width, info.height) else
+                  f" (the JPEG's EXIF orientation turns its stored {info.width}x{info.height} "
+                  f"pixels into the displayed {w}x{h}; give the displayed image's intrinsics)")
         for name, given, actual in (("width", width, w), ("height", height, h)):
             if given is not None and given != actual:
                 raise InvalidFieldError(
-                    f"{name} {given} differs from the decoded image's {name} {actual}",
+                    f"{name} {given} differs from the decoded image's {name} {actual}{turned}",
                     field=name, given=given, actual=actual)
+        for name, c, size in (("cx", cx, w), ("cy", cy, h)):
+            if not -0.5 <= c <= size - 0.5:
+                raise InvalidFieldError(
+                    f"{name} {c} lies outside the decoded {w}x{h} image{turned}",
+                    field=name, given=c, actual=size)
         timings["decode"] = (time.perf_counter() - t0) * 1e3
         res = state.localize(m, img, Camera(fx, fy, cx, cy, w, h))
         timings.update({k: float(res.timings_ms.get(k, 0.0)) for k in _STAGES})

@@ -137,6 +137,41 @@ async def test_size_mismatch(models: Path, demo: Demo) -> None:
             assert err["details"]["field"] == field
 
 
+def _with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """The JPEG with an APP1 EXIF segment holding only the orientation tag (1-8)."""
+    ifd = struct.pack(">H", 1) + struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0)
+    tiff = b"MM\x00*" + struct.pack(">I", 8) + ifd + struct.pack(">I", 0)
+    app1 = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(app1) + 2) + app1 + jpeg[2:]
+
+
+async def test_principal_point_outside_the_image(models: Path, demo: Demo) -> None:
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        for field, value in (("cx", q.width + 10.0), ("cy", -3.0)):
+            r = await c.post("/localize", files=image_file(q.data), data=q.form(**{field: value}))
+            err = assert_error(r, 422, "invalid_field")
+            assert err["details"]["field"] == field and "outside" in err["message"]
+
+
+async def test_exif_rotated_photo_names_the_orientation(models: Path, demo: Demo,
+                                                        jpeg: bytes) -> None:
+    # a phone photo stored landscape with "rotate 90" in EXIF is decoded as displayed
+    # (portrait); intrinsics of the stored pixels get a 422 that says why
+    q = demo.queries[0]
+    turned = _with_exif_orientation(jpeg, 6)
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(turned),
+                         data=q.form(width=q.width, height=q.height))  # the stored size
+        err = assert_error(r, 422, "invalid_field")
+        assert "EXIF orientation" in err["message"]
+        assert err["details"]["actual"] == q.height  # width of the displayed image
+        # the displayed image's intrinsics are accepted (the pose is another question)
+        form = q.form(width=q.height, height=q.width, cx=q.height / 2, cy=q.width / 2)
+        r = await c.post("/localize", files=image_file(turned), data=form)
+        assert r.status_code == 200, r.text
+
+
 async def test_unknown_and_malformed_map_ids(models: Path, demo: Demo) -> None:
     q = demo.queries[0]
     async with serve(models) as (_, c):
