@@ -127,7 +127,10 @@ def main() -> int:
         p0, r0 = errs[0]
         d = (metrics(pos, rot) - metrics(p0, r0)).mean(0)
         boot = (metrics(pos[:, idx], rot[:, idx]) - metrics(p0[:, idx], r0[:, idx])).mean(0)
-        lo, hi = np.nanpercentile(boot, [2.5, 97.5], axis=0)
+        # unlocalized queries are infinite errors: a resample where both medians are infinite
+        # has no difference (inf - inf), and percentiles are observed values, never interpolated
+        boot = np.where(np.isnan(boot), 0.0, boot)
+        lo, hi = np.percentile(boot, [2.5, 97.5], axis=0, method="inverted_cdf")
         diffs[f"{n} - {names[0]}"] = {k: {"mean": float(d[j]), "ci95": [float(lo[j]), float(hi[j])]}
                                       for j, k in enumerate(METRICS)}
         print(f"{n} - {names[0]} (seed-averaged, 95 % paired bootstrap over queries): "
