@@ -19,17 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
+from common import add_scene_args, scene_images
 
 from core.features2d import extract_2d
 from core.localize import scale_query
 from core.mapio import Map, load_map
 from core.matcher import two_way_best
 from core.pose import estimate_pose
-from core.scenes import load_image, read_scene
+from core.scenes import load_image
 from core.trainingset import pairs_for_image
 
 STAGES = ("shortlist", "coarse", "forest", "two_way", "inliers")
@@ -69,15 +69,10 @@ def stage_pairs(m: Map, f2d, camera) -> dict[str, np.ndarray]:  # type: ignore[n
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("maps", nargs="+")
-    ap.add_argument("--scene", required=True)
-    ap.add_argument("--split", default="query")
-    ap.add_argument("--every", type=int, default=1, help="use every n-th query")
+    add_scene_args(ap)
     ap.add_argument("--out", default="bench/results/recall.json")
     a = ap.parse_args()
-    scene = read_scene(a.scene)
-    queries = scene.split(a.split)[:: max(1, a.every)]
-    if not queries:
-        sys.exit(f"the scene has no images in split {a.split!r}")
+    scene, queries = scene_images(a)
     cloud = scene.load_cloud().xyz
     results: dict[str, dict] = {"scene": a.scene, "queries": len(queries), "maps": {}}
     for md in a.maps:

@@ -22,11 +22,12 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from common import add_scene_args, scene_images
 
 from core.geometry import project
 from core.localize import localize_image
 from core.mapio import load_map
-from core.scenes import load_image, read_scene
+from core.scenes import load_image
 
 DEPTH_BINS_M = ((0.0, 1.5), (1.5, 2.5), (2.5, 100.0))
 
@@ -34,15 +35,10 @@ DEPTH_BINS_M = ((0.0, 1.5), (1.5, 2.5), (2.5, 100.0))
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("map")
-    ap.add_argument("--scene", required=True)
-    ap.add_argument("--split", default="query")
-    ap.add_argument("--every", type=int, default=1, help="use every n-th image of the split")
+    add_scene_args(ap)
     ap.add_argument("--out", default="bench/results/reference.json")
     a = ap.parse_args()
-    scene = read_scene(a.scene)
-    images = scene.split(a.split)[:: max(1, a.every)]
-    if not images:
-        sys.exit(f"the scene has no images in split {a.split!r}")
+    _, images = scene_images(a)
     m = load_map(a.map)
     per_image, signed, depth = [], [], []
     for im in images:

@@ -26,36 +26,29 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import add_scene_args, metrics, scene_images
 
 from core.geometry import Camera
 from core.localize import match_image
-from core.mapio import load_map
+from core.mapio import Map, load_map
 from core.metrics import pose_errors
 from core.pose import estimate_pose
-from core.scenes import SceneImage, load_image, read_scene
+from core.scenes import SceneImage, load_image
 
 METRICS = ("median_position_m", "median_rotation_deg", "within_5cm_5deg")
 
 
-def metrics(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """(..., Q) errors -> (..., 3): median position m, median rotation deg (an observed error,
-    as core.metrics), fraction within 5 cm and 5 deg."""
-    med = [np.percentile(v, 50, axis=-1, method="inverted_cdf") for v in (pos, rot)]
-    return np.stack([*med, ((pos <= 0.05) & (rot <= 5.0)).mean(axis=-1)], -1)
-
-
-def cached_matches(map_dir: Path, images: list[SceneImage], cache: Path) -> list[dict]:
-    """Matches per image (arrays + camera), computed once and kept in ``cache``."""
+def cached_matches(m: Map, map_dir: Path, images: list[SceneImage], cache: Path
+                   ) -> list[dict]:
+    """Matches per image of map ``m`` (loaded from ``map_dir``): arrays + camera, computed
+    once and kept in ``cache``."""
     key = hashlib.sha256((map_dir / "map.json").read_bytes()).hexdigest()[:12]
     folder = cache / f"{map_dir.name}-{key}"
     folder.mkdir(parents=True, exist_ok=True)
-    m = None
     out = []
     for i, im in enumerate(images):
         path = folder / (re.sub(r"[^A-Za-z0-9._-]", "_", im.file) + ".npz")
         if not path.exists():
-            if m is None:
-                m = load_map(map_dir)
             t0 = time.perf_counter()
             mt = match_image(m, load_image(im.path), im.camera)
             c = mt.camera
@@ -74,25 +67,22 @@ def cached_matches(map_dir: Path, images: list[SceneImage], cache: Path) -> list
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("maps", nargs="+")
-    ap.add_argument("--scene", required=True)
-    ap.add_argument("--split", default="query")
-    ap.add_argument("--every", type=int, default=1, help="use every n-th image of the split")
+    add_scene_args(ap)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--bootstrap", type=int, default=2000)
     ap.add_argument("--cache", default="bench/results/matches")
     ap.add_argument("--out", default="bench/results/seeds.json")
     a = ap.parse_args()
-    images = read_scene(a.scene).split(a.split)[:: max(1, a.every)]
-    if not images:
-        sys.exit(f"the scene has no images in split {a.split!r}")
+    _, images = scene_images(a)
     if a.seeds < 1:
         sys.exit("--seeds must be at least 1")
     names, errs, report = [], [], {}
     for md in map(Path, a.maps):
         if not (md / "map.json").is_file():
             sys.exit(f"{md} is not a map directory (no map.json)")
-        matches = cached_matches(md, images, Path(a.cache))
-        pose_cfg = dict(load_map(md).resolved_config["pose"])
+        m = load_map(md)
+        matches = cached_matches(m, md, images, Path(a.cache))
+        pose_cfg = dict(m.resolved_config["pose"])
         pos = np.full((a.seeds, len(images)), np.inf)
         rot = np.full((a.seeds, len(images)), np.inf)
         for s in range(a.seeds):

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from common import metrics
 
 
 def load(spec: str) -> tuple[str, dict[str, dict]]:
@@ -30,14 +31,6 @@ def load(spec: str) -> tuple[str, dict[str, dict]]:
     if key not in maps:
         sys.exit(f"{path} has no map {key!r}; it has {sorted(maps)}")
     return key, {q["file"]: q for q in maps[key]["queries"]}
-
-
-def metrics(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """(median position m, median rotation deg, fraction within 5 cm and 5 deg), per row;
-    the same definitions as core.metrics.summarize (median = an observed error)."""
-    ok = (pos <= 0.05) & (rot <= 5.0)
-    med = [np.percentile(v, 50, axis=-1, method="inverted_cdf") for v in (pos, rot)]
-    return np.stack([*med, ok.mean(axis=-1)], -1)
 
 
 def main() -> int:
