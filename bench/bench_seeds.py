@@ -2,14 +2,15 @@
 
     .venv/bin/python bench/bench_seeds.py MAP_DIR [MAP_DIR ...] --scene SCENE \
         [--split query] [--every 1] [--seeds 10] [--cache bench/results/matches] \
-        [--out bench/results/seeds.json]
+        [--pose '{"threshold_px": 12}'] [--out bench/results/seeds.json]
 
 A run of ``bench_localize.py`` is one draw of the robust pose search (MLESAC samples from a
 seeded RNG): with a few dozen queries its median error moves with the seed by about as much
 as presets differ. Here the matches of every query are computed once per map
 (``core.localize.match_image``, cached on disk under ``--cache`` so that an interrupted run of
 the slow paper preset resumes), then the map's pose stage (``core.pose.estimate_pose``, its
-stored config) runs with seeds 0..N-1. Reported per map: median position / rotation and the
+stored config, or that config with the ``--pose`` overrides for every map) runs with seeds
+0..N-1. Reported per map: median position / rotation and the
 fraction within (5 cm, 5 deg) per seed (the definitions of ``core.metrics.summarize``), their
 mean and spread over seeds; with two or more maps, each map minus the first, averaged over
 seeds, with a 95 % paired bootstrap interval over queries.
@@ -28,6 +29,8 @@ from pathlib import Path
 import numpy as np
 from common import add_scene_args, metrics, scene_images
 
+from core.config import merge_config
+from core.errors import InvalidInputError
 from core.geometry import Camera
 from core.localize import match_image
 from core.mapio import Map, load_map
@@ -71,8 +74,15 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--bootstrap", type=int, default=2000)
     ap.add_argument("--cache", default="bench/results/matches")
+    ap.add_argument("--pose", default="{}", help="pose-stage options over each map's (JSON)")
     ap.add_argument("--out", default="bench/results/seeds.json")
     a = ap.parse_args()
+    try:
+        pose_overrides = json.loads(a.pose)
+    except json.JSONDecodeError as e:
+        sys.exit(f"--pose is not valid JSON: {e}")
+    if not isinstance(pose_overrides, dict):
+        sys.exit("--pose must be a JSON object of pose options")
     _, images = scene_images(a)
     if a.seeds < 1:
         sys.exit("--seeds must be at least 1")
@@ -82,7 +92,10 @@ def main() -> int:
             sys.exit(f"{md} is not a map directory (no map.json)")
         m = load_map(md)
         matches = cached_matches(m, md, images, Path(a.cache))
-        pose_cfg = dict(m.resolved_config["pose"])
+        try:
+            pose_cfg = merge_config(m.resolved_config["pose"], pose_overrides, "--pose")
+        except InvalidInputError as e:
+            sys.exit(str(e))
         pos = np.full((a.seeds, len(images)), np.inf)
         rot = np.full((a.seeds, len(images)), np.inf)
         for s in range(a.seeds):
@@ -130,6 +143,7 @@ def main() -> int:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"scene": a.scene, "split": a.split, "every": a.every,
+                               "pose_overrides": pose_overrides,
                                "files": [im.file for im in images], "seeds": a.seeds,
                                "maps": report, "differences": diffs}, indent=1))
     print(f"wrote {out}")

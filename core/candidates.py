@@ -2,7 +2,8 @@
 Descriptor-Matcher scores a few pairs per 2D keypoint instead of all N3.
 
 The index holds the training images' SIFT descriptors that the training set attached to each
-3D keypoint (its positives), at most ``max_per_keypoint`` per keypoint; a query descriptor's
+3D keypoint (its positives), all of them or at most ``max_per_keypoint`` per keypoint (a
+random subset); a query descriptor's
 ``k`` nearest neighbours (faiss HNSW, or exact search) name the candidate 3D keypoints. The
 Descriptor-Matcher still decides which candidates match.
 """
@@ -22,7 +23,7 @@ from core.trainingset import first_n_per_group
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,          # paper preset: no shortlist (exhaustive product matching)
     "k": 8,                    # nearest training descriptors per query keypoint
-    "max_per_keypoint": 6,     # training descriptors kept per 3D keypoint
+    "max_per_keypoint": 6,     # training descriptors kept per 3D keypoint (0 = all)
     "index": "hnsw",           # "hnsw" (faiss IndexHNSWFlat) or "flat" (exact)
     "hnsw_m": 32,
     "ef_construction": 80,
@@ -46,11 +47,17 @@ class CandidateIndex:
         cfg = merge_config(DEFAULT_CONFIG, config, "candidates")
         if len(pos_desc2d) == 0:
             raise InvalidInputError("no training descriptors to index")
-        rng = np.random.default_rng(int(cfg["seed"]))
-        order = rng.permutation(len(pos_kp3d))
-        kp = pos_kp3d[order]
-        srt = np.argsort(kp, kind="stable")
-        keep = np.sort(order[srt[first_n_per_group(kp[srt], int(cfg["max_per_keypoint"]))]])
+        cap = int(cfg["max_per_keypoint"])
+        if cap < 0:
+            raise InvalidInputError("candidates.max_per_keypoint must be >= 0 (0 = all)")
+        if cap == 0:
+            keep = np.arange(len(pos_kp3d))
+        else:
+            rng = np.random.default_rng(int(cfg["seed"]))
+            order = rng.permutation(len(pos_kp3d))
+            kp = pos_kp3d[order]
+            srt = np.argsort(kp, kind="stable")
+            keep = np.sort(order[srt[first_n_per_group(kp[srt], cap)]])
         desc = np.ascontiguousarray(pos_desc2d[keep], np.float32)
         return cls(desc, pos_kp3d[keep].astype(np.int64), cfg, _make_index(desc, cfg))
 

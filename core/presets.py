@@ -43,10 +43,18 @@ PRESETS: dict[str, dict[str, Any]] = {
         "matcher": {
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
         },
-        "candidates": {"enabled": True, "ef_search": 24},  # recall@8 0.96 (48: 0.99), same accuracy
+        # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
+        # most 318 per keypoint on 7-Scenes redkitchen) rather than 6: more true matches reach
+        # the forest; ef_search 24: HNSW recall@8 0.96 (48: 0.99), same accuracy (measured)
+        "candidates": {"enabled": True, "ef_search": 24, "max_per_keypoint": 0},
         # Guided-MLESAC by the forest's match probability, at most 2,500 samples: measured on
-        # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy
-        "pose": {"sampling": "guided", "max_iterations": 2500},
+        # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy.
+        # threshold 15 px (at the 512-px query scale): Kinect colour frames carry several
+        # pixels of colour-depth registration and reference-pose error (README), and the
+        # wider band lets the robust refinement use more of the correct matches; measured on
+        # 140 development queries, median position 4.02 -> 3.54 cm over 8 px (12 px: 3.69,
+        # 18 px: 3.64, 22 px: 3.75)
+        "pose": {"sampling": "guided", "max_iterations": 2500, "threshold_px": 15.0},
         # SIFT on queries scaled to 512 px (K follows): measured on the 7-Scenes development
         # queries, latency -20 % at the same accuracy (fewer, steadier keypoints)
         "localize": {"max_image_side": 512},

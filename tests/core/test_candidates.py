@@ -33,6 +33,18 @@ def test_shortlist_contains_true_keypoint(index):
     assert np.bincount(j2).max() == 1
 
 
+def test_max_per_keypoint_caps_or_keeps_all():
+    _, _, kp, desc = data(2, n3=40, per=5)
+    assert np.array_equal(CandidateIndex.build(desc, kp, {"max_per_keypoint": 0}).kp3d, kp)
+    capped = CandidateIndex.build(desc, kp, {"max_per_keypoint": 2})
+    assert np.array_equal(np.bincount(capped.kp3d), np.full(40, 2))
+    # the kept entries are the training descriptors of their own keypoints
+    rows = [np.flatnonzero((desc == d).all(1))[0] for d in capped.desc]
+    assert np.array_equal(kp[rows], capped.kp3d)
+    with pytest.raises(InvalidInputError, match="max_per_keypoint"):
+        CandidateIndex.build(desc, kp, {"max_per_keypoint": -1})
+
+
 def test_roundtrip_and_bad_config():
     _, _, kp, desc = data(1, n3=50)
     ci = CandidateIndex.build(desc, kp, {})
