@@ -1,7 +1,7 @@
 """Benchmark: accuracy and per-stage latency of localization on a scene's query split.
 
     .venv/bin/python bench/bench_localize.py MAP_DIR [MAP_DIR ...] --scene SCENE \
-        --out bench/results/localize.json
+        [--split query] [--every 1] [--warmup 1] --out bench/results/localize.json
 
 Each map is evaluated on the same queries (in-process; image decode included in the total).
 ``--variants`` adds query-time option sets, e.g. pose solvers:
@@ -45,13 +45,16 @@ def main() -> int:
     ap.add_argument("maps", nargs="+")
     ap.add_argument("--scene", required=True)
     ap.add_argument("--split", default="query")
+    ap.add_argument("--every", type=int, default=1, help="use every n-th image of the split")
     ap.add_argument("--out", default="bench/results/localize.json")
     ap.add_argument("--variants", default='{"": {}}', help="JSON {name: overrides}")
     ap.add_argument("--warmup", type=int, default=1, help="untimed queries first (JIT, caches)")
     a = ap.parse_args()
     variants = json.loads(a.variants)
+    if a.every < 1:
+        sys.exit("--every must be at least 1")
     results = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0]},
-               "scene": a.scene, "maps": {}}
+               "scene": a.scene, "split": a.split, "every": a.every, "maps": {}}
     for md in a.maps:
         t0 = time.perf_counter()
         m = load_map(md)
@@ -64,7 +67,7 @@ def main() -> int:
                 im = read_scene(a.scene).split(a.split)[0]
                 for _ in range(a.warmup):
                     localize_image(m, load_image(im.path), im.camera, ov)
-            ev = evaluate(m, a.scene, a.split, overrides=ov)
+            ev = evaluate(m, a.scene, a.split, overrides=ov, every=a.every)
             results["maps"][m.map_id + (f"/{name}" if name else "")] = {
                 "preset": m.meta.get("preset"), "n_keypoints3d": m.n_keypoints,
                 "load_seconds": load_s, "overrides": ov, "summary": ev["summary"],

@@ -7,7 +7,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from core.errors import SceneFormatError
+from core.errors import InvalidInputError, SceneFormatError
 from core.localize import localize_image
 from core.mapio import Map
 from core.metrics import pose_errors, summarize
@@ -16,10 +16,14 @@ from core.scenes import load_image, read_scene
 
 def evaluate(m: Map, scene_dir: str | Path, split: str = "query",
              overrides: Mapping[str, Any] | None = None,
-             progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
-    """Returns {"summary": ..., "queries": [...]}; latency is in-process, decode included."""
+             progress: Callable[[str, float], None] | None = None, every: int = 1
+             ) -> dict[str, Any]:
+    """Localize every ``every``-th image of the split. Returns {"summary": ...,
+    "queries": [...]}; latency is in-process, decode included."""
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise InvalidInputError(f"every must be a positive integer, got {every!r}")
     scene = read_scene(scene_dir)
-    images = scene.split(split)
+    images = scene.split(split)[::every]
     if not images:
         raise SceneFormatError(f"the scene has no images in split {split!r}")
     records, pos, rot, lat, ok = [], [], [], [], []

@@ -42,6 +42,16 @@ def test_fast_preset_localizes_all_queries(small_map):
     assert all(q["num_inliers"] >= 12 and 0.0 < q["confidence"] <= 1.0 for q in res["queries"])
 
 
+def test_evaluate_every_nth_query(small_map):
+    scene, map_dir = small_map
+    m = load_map(map_dir)
+    files = [im.file for im in read_scene(scene).split("query")]
+    res = evaluate(m, scene, every=2)
+    assert [q["file"] for q in res["queries"]] == files[::2]
+    with pytest.raises(InvalidInputError, match="every"):
+        evaluate(m, scene, every=0)
+
+
 def test_paper_mode_exhaustive_matching_localizes(small_map):
     scene, map_dir = small_map
     # the same map queried the paper's way: every (2D, 3D) pair through both stages
