@@ -42,6 +42,12 @@ def test_fast_preset_localizes_all_queries(small_map):
     assert all(q["num_inliers"] >= 12 and 0.0 < q["confidence"] <= 1.0 for q in res["queries"])
 
 
+def test_fast_preset_indexes_every_training_descriptor(small_map):
+    m = load_map(small_map[1])
+    assert m.candidates is not None
+    assert len(m.candidates.kp3d) == m.meta["stats"]["n_positives"]
+
+
 def test_evaluate_every_nth_query(small_map):
     scene, map_dir = small_map
     m = load_map(map_dir)
