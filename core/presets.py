@@ -45,7 +45,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         },
         # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
         # most 318 per keypoint on 7-Scenes redkitchen) rather than 6: more true matches reach
-        # the forest; ef_search 24: HNSW recall@8 0.96 (48: 0.99), same accuracy (measured)
+        # the forest; ef_search 24: HNSW recall@8 0.95 of exact search on that 168k-entry
+        # index (16: 0.92, 32: 0.96), accuracy as with 48 (measured)
         "candidates": {"enabled": True, "ef_search": 24, "max_per_keypoint": 0},
         # Guided-MLESAC by the forest's match probability, at most 2,500 samples: measured on
         # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy.
