@@ -64,8 +64,8 @@ class CandidateIndex:
     def arrays(self) -> dict[str, np.ndarray]:
         import faiss
 
-        return {"cand_desc": self.desc, "cand_kp3d": self.kp3d,
-                "cand_index": faiss.serialize_index(self.index)}
+        # the index stores the vectors itself (flat storage): they are not written twice
+        return {"cand_kp3d": self.kp3d, "cand_index": faiss.serialize_index(self.index)}
 
     @classmethod
     def from_arrays(cls, a: Mapping[str, np.ndarray], config: Mapping[str, Any]) -> CandidateIndex:
@@ -73,8 +73,11 @@ class CandidateIndex:
 
         cfg = merge_config(DEFAULT_CONFIG, config, "candidates")
         try:
-            desc, kp = a["cand_desc"].astype(np.float32), a["cand_kp3d"].astype(np.int64)
+            kp = a["cand_kp3d"].astype(np.int64)
             index: Any = faiss.deserialize_index(np.ascontiguousarray(a["cand_index"], np.uint8))
+            # maps written before 2026-12-16 store the vectors twice (cand_desc)
+            desc = (a["cand_desc"].astype(np.float32) if "cand_desc" in a
+                    else _stored_vectors(index))
         except (KeyError, RuntimeError) as e:
             raise MapFormatError(f"candidate index is missing or corrupt: {e}") from e
         if index.ntotal != len(desc) or len(kp) != len(desc):
@@ -105,6 +108,17 @@ class CandidateIndex:
         n3 = int(self.kp3d.max()) + 1
         key = np.unique(i2 * n3 + i3)
         return key // n3, key % n3
+
+
+def _stored_vectors(index: Any) -> np.ndarray:
+    """A copy (ntotal, d) float32 of the vectors a flat or HNSW-flat faiss index stores."""
+    import faiss
+
+    storage = faiss.downcast_index(index.storage) if hasattr(index, "hnsw") else index
+    if not hasattr(storage, "get_xb"):
+        raise RuntimeError(f"unsupported index storage {type(storage).__name__}")
+    n, d = int(index.ntotal), int(index.d)
+    return faiss.rev_swig_ptr(storage.get_xb(), n * d).reshape(n, d).copy()
 
 
 def _make_index(desc: np.ndarray, cfg: Mapping[str, Any]) -> Any:

@@ -45,10 +45,17 @@ def test_max_per_keypoint_caps_or_keeps_all():
         CandidateIndex.build(desc, kp, {"max_per_keypoint": -1})
 
 
-def test_roundtrip_and_bad_config():
+@pytest.mark.parametrize("index", ["hnsw", "flat"])
+def test_roundtrip_and_bad_config(index):
     _, _, kp, desc = data(1, n3=50)
-    ci = CandidateIndex.build(desc, kp, {})
-    back = CandidateIndex.from_arrays(ci.arrays(), {})
+    ci = CandidateIndex.build(desc, kp, {"index": index})
+    arrays = ci.arrays()
+    assert "cand_desc" not in arrays  # the index holds the vectors
+    back = CandidateIndex.from_arrays(arrays, {})
+    assert np.array_equal(back.desc, ci.desc)
+    # maps written before the vectors were stored once still load
+    old = CandidateIndex.from_arrays(arrays | {"cand_desc": ci.desc}, {})
+    assert np.array_equal(old.desc, ci.desc)
     q = desc[:10]
     assert np.array_equal(np.c_[ci.search(q)], np.c_[back.search(q)])
     with pytest.raises(InvalidInputError):
