@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import add_scene_args
 
 from core.evaluate import evaluate
 from core.mapio import load_map
@@ -43,9 +44,7 @@ def stage_stats(records: list[dict]) -> dict[str, dict[str, float]]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("maps", nargs="+")
-    ap.add_argument("--scene", required=True)
-    ap.add_argument("--split", default="query")
-    ap.add_argument("--every", type=int, default=1, help="use every n-th image of the split")
+    add_scene_args(ap)
     ap.add_argument("--out", default="bench/results/localize.json")
     ap.add_argument("--variants", default='{"": {}}', help="JSON {name: overrides}")
     ap.add_argument("--warmup", type=int, default=1, help="untimed queries first (JIT, caches)")
