@@ -18,7 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from core.errors import MapNotFoundError
-from core.mapio import Map, check_map_id, load_map
+from core.io.mapio import Map, check_map_id, load_map
 
 log = logging.getLogger(__name__)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from core.mapio import MAP_ID_RE
+from core.io.mapio import MAP_ID_RE
 
 MiB = 1024 * 1024
 

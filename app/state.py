@@ -22,7 +22,7 @@ from app.metrics import Metrics
 from app.registry import MapRegistry
 from app.settings import Settings
 from core.geometry import Camera
-from core.mapio import Map
+from core.io.mapio import Map
 
 if TYPE_CHECKING:
     from core.localize import LocalizationResult

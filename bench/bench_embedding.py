@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 from sklearn.cross_decomposition import CCA
 
-from core.features2d import extract_2d
+from core.features.features2d import extract_2d
+from core.io.mapio import load_map
+from core.io.scenes import load_image, read_scene
 from core.localize import scale_query
-from core.mapio import load_map
-from core.scenes import load_image, read_scene
-from core.trainingset import pairs_for_image
+from core.matching.trainingset import pairs_for_image
 
 KS = (8, 32, 128)
 

@@ -20,8 +20,8 @@ import httpx
 import numpy as np
 
 from core.geometry import Pose
+from core.io.scenes import read_scene
 from core.metrics import pose_errors
-from core.scenes import read_scene
 
 
 def main() -> int:

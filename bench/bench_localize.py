@@ -26,7 +26,7 @@ import numpy as np
 from common import add_scene_args
 
 from core.evaluate import evaluate
-from core.mapio import load_map
+from core.io.mapio import load_map
 
 STAGES = ("features2d", "candidates", "matcher", "pose")
 
@@ -60,8 +60,8 @@ def main() -> int:
         load_s = time.perf_counter() - t0
         for name, ov in variants.items():
             if a.warmup:
+                from core.io.scenes import load_image, read_scene
                 from core.localize import localize_image
-                from core.scenes import load_image, read_scene
 
                 im = read_scene(a.scene).split(a.split)[0]
                 for _ in range(a.warmup):

@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 from common import add_scene_args, scene_images
 
-from core.features2d import extract_2d
+from core.features.features2d import extract_2d
+from core.io.mapio import Map, load_map
+from core.io.scenes import load_image
 from core.localize import scale_query
-from core.mapio import Map, load_map
-from core.matcher import two_way_best
-from core.pose import estimate_pose
-from core.scenes import load_image
-from core.trainingset import pairs_for_image
+from core.matching.matcher import two_way_best
+from core.matching.trainingset import pairs_for_image
+from core.pose.estimate import estimate_pose
 
 STAGES = ("shortlist", "coarse", "forest", "two_way", "inliers")
 

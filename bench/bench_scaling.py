@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.candidates import CandidateIndex, _make_index
 from core.evaluate import evaluate
-from core.features2d import extract_2d
-from core.mapio import Map, load_map
-from core.scenes import load_image, read_scene
+from core.features.features2d import extract_2d
+from core.io.mapio import Map, load_map
+from core.io.scenes import load_image, read_scene
+from core.matching.candidates import CandidateIndex, _make_index
 
 
 def distractor_descriptors(scene_dir: Path | None, n: int, rng: np.random.Generator) -> np.ndarray:

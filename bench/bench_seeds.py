@@ -8,7 +8,7 @@ A run of ``bench_localize.py`` is one draw of the robust pose search (MLESAC sam
 seeded RNG): with a few dozen queries its median error moves with the seed by about as much
 as presets differ. Here the matches of every query are computed once per map
 (``core.localize.match_image``, cached on disk under ``--cache`` so that an interrupted run of
-the slow paper preset resumes), then the map's pose stage (``core.pose.estimate_pose``, its
+the slow paper preset resumes), then the map's pose stage (``core.pose.estimate.estimate_pose``, its
 stored config, or that config with the ``--pose`` overrides for every map) runs with seeds
 0..N-1. Reported per map: median position / rotation and the
 fraction within (5 cm, 5 deg) per seed (the definitions of ``core.metrics.summarize``), their
@@ -32,11 +32,11 @@ from common import add_scene_args, metrics, scene_images
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera
+from core.io.mapio import Map, load_map
+from core.io.scenes import SceneImage, load_image
 from core.localize import match_image
-from core.mapio import Map, load_map
 from core.metrics import pose_errors
-from core.pose import estimate_pose
-from core.scenes import SceneImage, load_image
+from core.pose.estimate import estimate_pose
 
 METRICS = ("median_position_m", "median_rotation_deg", "within_5cm_5deg")
 

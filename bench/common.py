@@ -10,7 +10,7 @@ import sys
 
 import numpy as np
 
-from core.scenes import Scene, SceneImage, read_scene
+from core.io.scenes import Scene, SceneImage, read_scene
 
 
 def add_scene_args(ap: argparse.ArgumentParser, every: bool = True) -> None:

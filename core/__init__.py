@@ -2,17 +2,16 @@
 
 The method of Nadeem et al., "Unconstrained Matching of 2D and 3D Descriptors for
 6-DOF Pose Estimation": SIFT on images, 3D keypoints + RIFT on the cloud, a learned
-two-stage Descriptor-Matcher, MLESAC + P3P and refinement. One module per stage:
+two-stage Descriptor-Matcher, MLESAC + P3P and refinement. Grouped by stage:
 
-- scenes: scene directory I/O (cloud.ply + cameras.json + images)
-- importers.sevenscenes / synthetic: scene writers
-- features2d / features3d: keypoints and descriptors
-- trainingset: 2D-3D training pairs (back ray tracing, Depth Block Filtering)
-- matcher: the Descriptor-Matcher (tree + forest), stored without pickle
-- candidates: the fast preset's shortlist in front of the matcher
-- pose: MLESAC + P3P and refinement
-- localize / mapbuild / mapio: query, map building, stored maps
-- metrics: pose errors and the paper-style summary
+- io/: scene directories (scenes), dataset importers (importers/), stored maps (mapio)
+- features/: 2D SIFT (features2d); 3D keypoints and RIFT (features3d, scalespace, rift,
+  pointcloud)
+- matching/: 2D-3D training pairs (trainingset), the Descriptor-Matcher (matcher, trees,
+  treekernels), the fast preset's shortlist (candidates)
+- pose/: MLESAC + P3P (mlesac) and the pose stage with refinement (estimate)
+- the pipeline at the top: localize (query), mapbuild (map building), evaluate, presets,
+  config, cli; shared helpers geometry, metrics, errors; synthetic (the demo scene writer)
 """
 
 __version__ = "0.1.0"

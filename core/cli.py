@@ -28,7 +28,7 @@ def _json_safe(o: Any) -> Any:
 
 
 def cmd_import_7scenes(a: argparse.Namespace) -> int:
-    from core.importers.sevenscenes import import_7scenes, parse_slice
+    from core.io.importers.sevenscenes import import_7scenes, parse_slice
 
     rep = import_7scenes(Path(a.src), Path(a.scene), parse_slice(a.train), parse_slice(a.query),
                          voxel_size=a.voxel_size, color_baseline=a.color_baseline,
@@ -57,9 +57,9 @@ def cmd_build_map(a: argparse.Namespace) -> int:
 
 def cmd_localize(a: argparse.Namespace) -> int:
     from core.geometry import Camera
+    from core.io.mapio import load_map
+    from core.io.scenes import load_image
     from core.localize import localize_image
-    from core.mapio import load_map
-    from core.scenes import load_image
 
     t0 = time.perf_counter()
     m = load_map(a.map_dir)
@@ -75,7 +75,7 @@ def cmd_localize(a: argparse.Namespace) -> int:
 
 def cmd_evaluate(a: argparse.Namespace) -> int:
     from core.evaluate import evaluate
-    from core.mapio import load_map
+    from core.io.mapio import load_map
     from core.metrics import format_table
 
     m = load_map(a.map_dir)

@@ -8,10 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from core.errors import InvalidInputError, SceneFormatError
+from core.io.mapio import Map
+from core.io.scenes import load_image, read_scene
 from core.localize import localize_image
-from core.mapio import Map
 from core.metrics import pose_errors, summarize
-from core.scenes import load_image, read_scene
 
 
 def evaluate(m: Map, scene_dir: str | Path, split: str = "query",

@@ -18,11 +18,11 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.features2d import extract_2d
+from core.features.features2d import extract_2d
 from core.geometry import Camera, Pose
-from core.mapio import Map
-from core.matcher import two_way_best
-from core.pose import estimate_pose, pose_confidence
+from core.io.mapio import Map
+from core.matching.matcher import two_way_best
+from core.pose.estimate import estimate_pose, pose_confidence
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,7 @@ def match_image(m: Map, image: np.ndarray, camera: Camera,
     """The query steps of ``localize_image`` before the pose: SIFT, shortlist, matcher.
 
     ``image`` (H, W, 3) BGR uint8 with pinhole intrinsics ``camera``; for evaluations that
-    run the pose stage several times (``core.pose.estimate_pose`` on the matches).
+    run the pose stage several times (``core.pose.estimate.estimate_pose`` on the matches).
     """
     _check_query(image, camera)
     return _match(m, image, camera, _config(m, overrides), _Laps())

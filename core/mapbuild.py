@@ -4,7 +4,7 @@ Stage outputs (3D features, per-image pairs, the trained matcher) are kept in a 
 directory (default: a hidden sibling of the output, ``.NAME.work``) keyed by a hash of what
 produces them (options; for the matcher, its training data), so an interrupted build resumes
 where it stopped and a changed option recomputes only the stages it affects.
-The map itself is written atomically (core.mapio.save_map).
+The map itself is written atomically (core.io.mapio.save_map).
 """
 
 from __future__ import annotations
@@ -20,15 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from core.candidates import CandidateIndex
 from core.errors import SceneFormatError
-from core.features2d import extract_2d
-from core.features3d import extract_3d
-from core.mapio import check_map_id, json_default, save_map
-from core.matcher import DescriptorMatcher, train_matcher
+from core.features.features2d import extract_2d
+from core.features.features3d import extract_3d
+from core.io.mapio import check_map_id, json_default, save_map
+from core.io.scenes import load_image, read_scene
+from core.matching.candidates import CandidateIndex
+from core.matching.matcher import DescriptorMatcher, train_matcher
+from core.matching.trainingset import TrainingSet, pairs_for_image, sample_negatives
 from core.presets import build_config
-from core.scenes import load_image, read_scene
-from core.trainingset import TrainingSet, pairs_for_image, sample_negatives
 
 Progress = Callable[[str, float], None]
 

@@ -13,9 +13,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from core import candidates, features2d, features3d, localize_config, matcher, pose, trainingset
+from core import localize_config
 from core.config import merge_config
 from core.errors import InvalidInputError
+from core.features import features2d, features3d
+from core.matching import candidates, matcher, trainingset
+from core.pose import estimate as pose
 
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "features2d": features2d.DEFAULT_CONFIG,

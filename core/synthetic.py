@@ -27,7 +27,7 @@ import numpy as np
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose
-from core.scenes import PointCloud, image_record, write_scene
+from core.io.scenes import PointCloud, image_record, write_scene
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "room_size": [4.0, 3.0, 2.5],  # L (x), W (y), H (z), metres

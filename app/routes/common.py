@@ -6,7 +6,7 @@ from typing import Any
 
 from app.errors import ErrorBody
 from core.errors import InvalidInputError
-from core.mapio import check_map_id
+from core.io.mapio import check_map_id
 
 
 def checked_map_id(map_id: str) -> str:

@@ -16,8 +16,8 @@ from app.routes.common import checked_map_id, error_responses
 from app.schemas import CamFromWorld, LocalizeResponse, Timings
 from app.state import AppState, get_state
 from core.geometry import Camera
-from core.mapio import Map
-from core.scenes import decode_image
+from core.io.mapio import Map
+from core.io.scenes import decode_image
 
 if TYPE_CHECKING:
     from core.localize import LocalizationResult

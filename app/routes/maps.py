@@ -29,7 +29,7 @@ from app.schemas import CreateMapRequest, FailedMap, JobInfo, MapInfo, MapList
 from app.settings import Settings
 from app.state import AppState, get_state, iso
 from core.errors import InvalidInputError, SceneFormatError
-from core.mapio import Map
+from core.io.mapio import Map
 
 router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
 State = Annotated[AppState, Depends(get_state)]
@@ -83,7 +83,7 @@ def _scene_under_root(settings: Settings, scene_path: str) -> Path:
 
 
 def _check_scene(scene_dir: Path) -> None:
-    from core.scenes import read_scene
+    from core.io.scenes import read_scene
 
     if not read_scene(scene_dir).split("train"):
         raise SceneFormatError("the scene has no images in the 'train' split")

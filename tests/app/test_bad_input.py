@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from core.scenes import load_image
+from core.io.scenes import load_image
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio

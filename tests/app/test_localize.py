@@ -13,8 +13,8 @@ import pytest
 
 from app.conventions import cam_from_world_from_arkit
 from core.geometry import Pose
+from core.io.scenes import load_image
 from core.localize import LocalizationResult
-from core.scenes import load_image
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio

@@ -8,12 +8,12 @@ import pytest
 from core.errors import InvalidInputError
 from core.evaluate import evaluate
 from core.geometry import Camera, project
+from core.io.mapio import load_map
+from core.io.scenes import load_image, read_scene
 from core.localize import localize_image, match_image
 from core.mapbuild import build_map
-from core.mapio import load_map
 from core.metrics import pose_errors
-from core.pose import estimate_pose
-from core.scenes import load_image, read_scene
+from core.pose.estimate import estimate_pose
 from core.synthetic import make_demo_scene
 
 SMALL_SCENE = {"n_train": 24, "n_query": 4, "point_spacing": 0.012}

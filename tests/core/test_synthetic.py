@@ -11,7 +11,7 @@ import pytest
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import project
-from core.scenes import Scene, load_image, read_scene
+from core.io.scenes import Scene, load_image, read_scene
 from core.synthetic import DEFAULT_CONFIG, make_demo_scene, make_world, render
 
 SMALL = {"n_train": 6, "n_query": 2, "point_spacing": 0.02}

@@ -6,7 +6,7 @@ metres). Depth intrinsics: fx = fy = 585, cx = 320, cy = 240 px.
 
 Colour and depth are not registered: the colour camera model, its fit
 (``measure_color_registration``) and the measured figures are documented in
-``core.importers.registration``.
+``core.io.importers.registration``.
 
 Default (``color_baseline=True``): the scene's colour camera pose is the depth pose shifted by
 (tx, ty, 0) with the measured intrinsics. Measured on the development split (fast preset,
@@ -36,7 +36,7 @@ import numpy as np
 
 from core.errors import InvalidInputError, SceneFormatError
 from core.geometry import Pose, project_to_so3
-from core.importers.registration import (
+from core.io.importers.registration import (
     DEFAULT_REGISTRATION,
     DEFAULT_REGISTRATION_NO_BASELINE,
     DEPTH_CX,
@@ -47,7 +47,7 @@ from core.importers.registration import (
     ColorRegistration,
     measure_color_registration,
 )
-from core.scenes import PointCloud, image_record, write_scene
+from core.io.scenes import PointCloud, image_record, write_scene
 
 Z_MIN, Z_MAX = 0.3, 4.0  # metres kept from the depth maps
 EDGE_MARGIN = 2  # px: drop depth pixels this close to a discontinuity (flying pixels)

@@ -120,7 +120,7 @@ class TreeEnsemble:
         A: (N2, p), B: (N3, q) with p + q = n_features; compiled traversal (numba). With
         ``cut``, a pair leaves the forest once its mean cannot exceed ``cut``: values above
         ``cut`` are exact, the others are upper bounds <= ``cut``."""
-        from core import treekernels
+        from core.matching import treekernels
 
         if A.shape[1] + B.shape[1] != self.n_features:
             raise InvalidInputError("A and B widths must add up to the tree's feature count")
@@ -130,7 +130,7 @@ class TreeEnsemble:
     @cached_property
     def packed_nodes(self) -> np.ndarray:
         """(M, 3) int32 (left, right, feature) rows, the compiled evaluator's layout."""
-        from core import treekernels
+        from core.matching import treekernels
 
         return treekernels.pack_nodes(self.left, self.right, self.feature)
 

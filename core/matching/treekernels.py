@@ -1,4 +1,4 @@
-"""Compiled tree traversal (numba). Imported lazily by core.trees: compiling happens on the
+"""Compiled tree traversal (numba). Imported lazily by core.matching.trees: compiling happens on the
 first call (cached on disk where the package directory is writable).
 
 Layout: each node's (left, right, feature) are packed in one (M, 3) int32 row next to its

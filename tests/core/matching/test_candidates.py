@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from core.candidates import CandidateIndex
 from core.errors import InvalidInputError
+from core.matching.candidates import CandidateIndex
 
 
 def data(seed=0, n3=500, per=4):

@@ -3,7 +3,7 @@ array file) and .npz arrays loaded with ``allow_pickle=False``.
 
     MAP_DIR/map.json            metadata + checksums
     MAP_DIR/keypoints3d.npz     xyz (N3, 3) float64 metres, descriptors (N3, D) float32
-    MAP_DIR/matcher.npz         the Descriptor-Matcher's trees (core.trees)
+    MAP_DIR/matcher.npz         the Descriptor-Matcher's trees (core.matching.trees)
     MAP_DIR/candidates.npz      the fast preset's shortlist index (optional)
 
 Writing is atomic: the map is assembled in a hidden sibling directory and renamed into place;
@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from core.candidates import CandidateIndex
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
-from core.matcher import DescriptorMatcher
+from core.matching.candidates import CandidateIndex
+from core.matching.matcher import DescriptorMatcher
 
 FORMAT = "scanloc-map"
 FORMAT_VERSION = 1

@@ -4,7 +4,7 @@ Inputs are pixel observations ``points2d`` (N, 2) of world points ``points3d`` (
 seen by a pinhole ``Camera`` (no distortion). The result is ``cam_from_world`` (see
 ``core.geometry``) plus the inlier mask. Methods (explicit registry ``METHODS``):
 
-* ``"mlesac"`` (paper): MLESAC + P3P, uniform or Guided-MLESAC sampling (``core.mlesac``;
+* ``"mlesac"`` (paper): MLESAC + P3P, uniform or Guided-MLESAC sampling (``core.pose.mlesac``;
   measured on 7-Scenes, the inlier rate of matches rises from 11 % at forest probability
   p = 0.5-0.55 to 91 % at p = 0.9-0.95, which guided sampling exploits).
 * ``"poselib"``: PoseLib 2.0.5 LO-RANSAC (``estimate_absolute_pose``) with bundle adjustment.
@@ -31,7 +31,7 @@ import poselib
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose, check_array
-from core.mlesac import (
+from core.pose.mlesac import (
     MIN_DEPTH,
     mlesac,
     mlesac_negative_log_likelihood,

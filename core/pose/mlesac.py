@@ -1,4 +1,4 @@
-"""MLESAC with P3P minimal solvers: the paper's robust pose search (used by ``core.pose``).
+"""MLESAC with P3P minimal solvers: the paper's robust pose search (used by ``core.pose.estimate``).
 
 MLESAC (Torr & Zisserman 2000) draws minimal samples of three 2D-3D matches, solves each with
 P3P (``poselib.p3p`` on unit bearing vectors) and scores every solution (up to 4 per sample)
@@ -12,7 +12,7 @@ camera count as outliers. Termination is adaptive: stop after
 With ``sampling="guided"`` (Guided-MLESAC, Tordoff & Murray 2005) a match is drawn with
 probability proportional to its ``prior`` (the forest's match probability minus 0.5, plus
 ``guided_floor``), and ``w`` is the inliers' share of the sampling weight; the scoring is
-unchanged. Config keys are those of ``core.pose.DEFAULT_CONFIG``.
+unchanged. Config keys are those of ``core.pose.estimate.DEFAULT_CONFIG``.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError
-from core.trainingset import first_n_per_group
+from core.matching.trainingset import first_n_per_group
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,          # paper preset: no shortlist (exhaustive product matching)

@@ -1,4 +1,4 @@
-"""Voxel grids and Gaussian scale space of point data (used by ``core.features3d``).
+"""Voxel grids and Gaussian scale space of point data (used by ``core.features.features3d``).
 
 Points are binned into cubic voxel cells (``cells``, ``cell_sums``, ``voxelize``) and
 per-point values are smoothed with Gaussians on dense grids that cover only the occupied

@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from core import features3d as f3
-from core import scalespace
 from core.errors import InvalidInputError
+from core.features import features3d as f3
+from core.features import scalespace
 
 VOXEL = 0.005
 CFG = {"voxel_size": VOXEL, "normal_radius": 0.015, "sift3d": {"min_scale": 0.01},

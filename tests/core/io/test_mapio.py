@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
-from core.mapio import check_map_id, load_map, save_map
-from tests.core.test_matcher import SMALL, generated
+from core.io.mapio import check_map_id, load_map, save_map
+from tests.core.matching.test_matcher import SMALL, generated
 
 
 @pytest.fixture(scope="module")
 def matcher():
-    from core.matcher import train_matcher
+    from core.matching.matcher import train_matcher
 
     X, y, c3, *_ = generated(2, n3=50, n_pos=500)
     return train_matcher(X, y, 128, SMALL), c3

@@ -1,4 +1,4 @@
-"""Voxel cells, block tiling and Gaussian smoothing of point data (core.scalespace)."""
+"""Voxel cells, block tiling and Gaussian smoothing of point data (core.features.scalespace)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from core import scalespace
+from core.features import scalespace
 
 
 def test_voxelize_averages_points_and_intensity_per_cell() -> None:

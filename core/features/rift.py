@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from core.errors import InvalidInputError
-from core.pointcloud import CHUNK, K_FIT, check_points, knn
+from core.features.pointcloud import CHUNK, K_FIT, check_points, knn
 
 
 def _intensity_gradient(tree: cKDTree, xyz: np.ndarray, inten: np.ndarray,

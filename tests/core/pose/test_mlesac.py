@@ -1,11 +1,11 @@
-"""Tests for core.mlesac: the MLESAC likelihood, residuals and samplers."""
+"""Tests for core.pose.mlesac: the MLESAC likelihood, residuals and samplers."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from core.geometry import Camera, Pose
-from core.mlesac import (
+from core.pose.mlesac import (
     CHI2_2DOF_95,
     mlesac_negative_log_likelihood,
     sigma_from_threshold,

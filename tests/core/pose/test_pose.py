@@ -1,4 +1,4 @@
-"""Tests for core.pose: robust absolute pose (MLESAC + P3P, PoseLib, MAGSAC)."""
+"""Tests for core.pose.estimate: robust absolute pose (MLESAC + P3P, PoseLib, MAGSAC)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose, project
-from core.pose import (
+from core.pose.estimate import (
     DEFAULT_CONFIG,
     METHODS,
     PoseEstimate,

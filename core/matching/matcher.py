@@ -5,7 +5,7 @@ splits = max leaf nodes - 1, number of trees) are chosen by grid search on an 8:
 the coarse tree by F2 (it is a recall-oriented filter), the forest by F0.5 (tuned for
 precision, as the paper's fine matcher). The final fit uses all data.
 
-Stored as plain arrays (core.trees.TreeEnsemble, .npz loaded with allow_pickle=False):
+Stored as plain arrays (core.matching.trees.TreeEnsemble, .npz loaded with allow_pickle=False):
 loading a map never unpickles code, unlike joblib/pickle of the sklearn objects.
 """
 
@@ -21,7 +21,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.trees import TreeEnsemble
+from core.matching.trees import TreeEnsemble
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "val_fraction": 0.2,           # the paper's 8:2 split for the grid search

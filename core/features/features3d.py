@@ -11,7 +11,7 @@ sigma = min_scale * 2^(octave + (s - 1) / n), DoG of adjacent levels, extrema ov
 and adjacent scales above a contrast) computed on dense voxel grids: octave o averages
 the cloud into cells of h = max(voxel_size, min_scale / 2) * 2^o, splats them
 trilinearly, blurs with cascaded separable Gaussians (exactly tiled into blocks) and reads
-back (``core.scalespace``; no per-point loops; cost ~ occupied volume). Two tests that PCL
+back (``core.features.scalespace``; no per-point loops; cost ~ occupied volume). Two tests that PCL
 lacks drop what image SIFT would not report: Lowe's edge test, and extrema at cloud borders
 and holes, where the normalised average makes spurious DoG extrema (~80 % of the raw
 extrema of a real 7-Scenes kitchen cloud). Keypoints are snapped to the nearest cloud
@@ -31,13 +31,13 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core import rift, scalespace
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.pointcloud import CHUNK as _CHUNK
-from core.pointcloud import K_FIT as _K_FIT
-from core.pointcloud import check_points as _points
-from core.pointcloud import knn as _knn
+from core.features import rift, scalespace
+from core.features.pointcloud import CHUNK as _CHUNK
+from core.features.pointcloud import K_FIT as _K_FIT
+from core.features.pointcloud import check_points as _points
+from core.features.pointcloud import knn as _knn
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "detector": "sift3d",        # "sift3d" (DoG on colour/curvature) or "harris3d" (geometry)
@@ -302,7 +302,7 @@ def detect_keypoints(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
 def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cloud: np.ndarray,
                   keypoints_xyz: np.ndarray, config: Mapping[str, Any] | None = None
                   ) -> np.ndarray:
-    """RIFT at keypoints (K, 3) -> (K, n_rings * n_bins) float32 (see ``core.rift``);
+    """RIFT at keypoints (K, 3) -> (K, n_rings * n_bins) float32 (see ``core.features.rift``);
     ``config`` is a features3d config (its "rift" options are used)."""
     return rift.describe_rift(xyz_cloud, intensity_cloud, normals_cloud, keypoints_xyz,
                               _config(config)["rift"])

@@ -9,7 +9,7 @@ import pytest
 
 from core.errors import ImageDecodeError, SceneFormatError
 from core.geometry import Camera, Pose
-from core.scenes import PointCloud, decode_image, image_record, read_scene, write_scene
+from core.io.scenes import PointCloud, decode_image, image_record, read_scene, write_scene
 
 
 def make(root, file="images/a.png"):

@@ -1,11 +1,11 @@
-"""Colour-to-depth registration model (core.importers.registration)."""
+"""Colour-to-depth registration model (core.io.importers.registration)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from core.geometry import Pose
-from core.importers.registration import ColorRegistration
+from core.io.importers.registration import ColorRegistration
 
 
 def test_registration_model_maps_pixels() -> None:

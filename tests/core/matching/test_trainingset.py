@@ -3,7 +3,7 @@
 import numpy as np
 
 from core.geometry import Camera, Pose
-from core.trainingset import (
+from core.matching.trainingset import (
     TrainingSet,
     pair_one_to_one,
     pairs_for_image,

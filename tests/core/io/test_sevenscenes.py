@@ -10,15 +10,15 @@ import pytest
 
 from core.errors import InvalidInputError, SceneFormatError
 from core.geometry import Pose, project
-from core.importers.sevenscenes import (
+from core.io.importers.sevenscenes import (
     ImportReport,
     VoxelAccumulator,
     import_7scenes,
     parse_slice,
 )
-from core.scenes import read_scene
+from core.io.scenes import read_scene
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "7scenes-redkitchen"
+DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "7scenes-redkitchen"
 
 
 def need_data() -> Path:
