@@ -31,6 +31,7 @@ class Timings(BaseModel):
     candidates: float = 0.0
     matcher: float = 0.0
     pose: float = 0.0
+    refine: float = 0.0
     total: float = 0.0
 
 
@@ -50,6 +51,10 @@ class LocalizeResponse(BaseModel):
     num_matches: int = Field(description="2D-3D matches kept (p > 0.5, two-way best)")
     num_inliers: int = Field(description="matches consistent with the pose")
     confidence: float = Field(ge=0.0, le=1.0, description="heuristic pose confidence")
+    refined: bool = Field(
+        default=False, description="true when the guided refinement (matches to the map's "
+        "lifted training keypoints around the first pose) replaced the first pose; false when "
+        "it did not run (paper preset, maps built without it) or kept the first pose")
     reason: str | None = Field(description="why localization failed (null on success)")
     timings_ms: Timings
 

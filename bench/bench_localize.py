@@ -28,7 +28,7 @@ from common import add_scene_args
 from core.evaluate import evaluate
 from core.io.mapio import load_map
 
-STAGES = ("features2d", "candidates", "matcher", "pose")
+STAGES = ("features2d", "candidates", "matcher", "pose", "refine")
 
 
 def stage_stats(records: list[dict]) -> dict[str, dict[str, float]]:

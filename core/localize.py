@@ -3,7 +3,8 @@
 SIFT on the query; the Descriptor-Matcher over every (2D, 3D) pair (paper preset: coarse
 tree over the whole product, forest on survivors) or over a shortlist (fast preset);
 matches with forest probability > 0.5 that are two-way best; then robust pose
-(MLESAC + P3P and refinement by default).
+(MLESAC + P3P and refinement by default); then, where the preset enables it and the map
+stores lifted training keypoints, the guided refinement (core.pose.refine, beyond the paper).
 """
 
 from __future__ import annotations
@@ -18,11 +19,12 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.features.features2d import extract_2d
+from core.features.features2d import Features2D, extract_2d
 from core.geometry import Camera, Pose
 from core.io.mapio import Map
 from core.matching.matcher import two_way_best
 from core.pose.estimate import estimate_pose, pose_confidence
+from core.pose.refine import Refinement, refine_pose
 
 
 @dataclass(frozen=True)
@@ -42,6 +44,12 @@ class LocalizationResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     inlier_points2d: np.ndarray | None = None  # (I, 2) pixels of the input image
     inlier_points3d: np.ndarray | None = None  # (I, 3) metres
+    refinement: Refinement | None = None  # the guided refinement's outcome, when it ran
+
+    @property
+    def refined(self) -> bool:
+        """True when the guided refinement replaced the pose stage's pose."""
+        return self.refinement is not None and self.refinement.accepted
 
     def to_dict(self) -> dict[str, Any]:
         pose = None
@@ -53,7 +61,7 @@ class LocalizationResult:
             "success": self.success, "cam_from_world": pose, "num_keypoints": self.num_keypoints,
             "num_scored_pairs": self.num_scored_pairs, "num_matches": self.num_matches,
             "num_inliers": self.num_inliers, "confidence": self.confidence,
-            "reason": self.reason, "timings_ms": self.timings_ms,
+            "reason": self.reason, "refined": self.refined, "timings_ms": self.timings_ms,
         }
 
 
@@ -86,7 +94,8 @@ class Matches:
     downscaled copy with ``max_image_side``; ``input_camera`` is the caller's), ``points3d``
     (M, 3) metres, ``probability`` (M,) forest confidence, ``index2d`` / ``index3d`` (M,) into
     the query's keypoints and the map's 3D keypoints. ``num_keypoints`` SIFT keypoints,
-    ``num_scored_pairs`` pairs the forest scored, ``timings_ms`` per stage so far.
+    ``num_scored_pairs`` pairs the forest scored, ``timings_ms`` per stage so far;
+    ``features`` the query's SIFT (in the image SIFT ran on).
     """
 
     points2d: np.ndarray
@@ -99,6 +108,7 @@ class Matches:
     num_keypoints: int
     num_scored_pairs: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    features: Features2D | None = None
 
 
 class _Laps:
@@ -157,7 +167,7 @@ def _match(m: Map, image: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
         i2, i3, p = i2[best], i3[best], p[best]
     lap("matcher")
     return Matches(f2d.keypoints[i2], m.xyz[i3], p, i2, i3, camera, full_camera, n_kp,
-                   n_scored, lap.t)
+                   n_scored, lap.t, f2d)
 
 
 def match_image(m: Map, image: np.ndarray, camera: Camera,
@@ -191,6 +201,24 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         return LocalizationResult(False, None, n_kp, n_scored, n_match, 0, 0.0,
                                   "no pose consistent with enough matches", t)
     inl2d = unscale_pixels(mt.points2d[est.inliers], mt.input_camera, mt.camera)  # caller's px
+    ref = refine(m, mt, est.cam_from_world, float(cfg["pose"]["threshold_px"]), cfg["refine"])
+    if ref is not None:
+        lap("refine")
+    pose = ref.cam_from_world if ref is not None else est.cam_from_world
     return LocalizationResult(
-        True, est.cam_from_world, n_kp, n_scored, n_match, est.num_inliers,
-        pose_confidence(est, n_match), None, t, inl2d, mt.points3d[est.inliers])
+        True, pose, n_kp, n_scored, n_match, est.num_inliers,
+        pose_confidence(est, n_match), None, t, inl2d, mt.points3d[est.inliers], ref)
+
+
+def refine(m: Map, mt: Matches, coarse: Pose, threshold_px: float,
+           config: Mapping[str, Any]) -> Refinement | None:
+    """The guided refinement of ``coarse`` (core.pose.refine) in the caller's pixels, or None
+    when it is disabled or the map has no lifted keypoints (maps built without it)."""
+    if not config["enabled"] or m.lifted is None or mt.features is None:
+        return None
+    kp = unscale_pixels(mt.features.keypoints, mt.input_camera, mt.camera)
+    s = mt.input_camera.fx / mt.camera.fx
+    learned = (unscale_pixels(mt.points2d, mt.input_camera, mt.camera), mt.points3d,
+               threshold_px * s)
+    return refine_pose(coarse, kp, mt.features.descriptors, mt.input_camera, m.lifted, config,
+                       learned)

@@ -1,4 +1,5 @@
-"""Map building: scene directory -> stored map (features3d, training set, matcher, index).
+"""Map building: scene directory -> stored map (features3d, training set, matcher, index,
+and, where the preset refines poses, the training SIFT lifted through the cloud's depth).
 
 Stage outputs (3D features, per-image pairs, the trained matcher) are kept in a work
 directory (default: a hidden sibling of the output, ``.NAME.work``) keyed by a hash of what
@@ -23,6 +24,7 @@ import numpy as np
 from core.errors import SceneFormatError
 from core.features.features2d import extract_2d
 from core.features.features3d import extract_3d
+from core.features.lift import LiftedFeatures, lift_keypoints, quantize
 from core.io.mapio import check_map_id, json_default, save_map
 from core.io.scenes import load_image, read_scene
 from core.matching.candidates import CandidateIndex
@@ -121,28 +123,46 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
     kp_pairs = _hash(k3, cfg["features2d"], tcfg["alpha_px"], tcfg["tau_px"], tcfg["phi_m"])
     cloud_xyz = cloud.xyz
 
-    def image_pairs(i: int) -> dict[str, np.ndarray]:
+    lift_on = bool(cfg["refine"]["enabled"])
+    kp_lift = _hash(cloud_key, cfg["features2d"], cfg["lift"])
+    (work / "lift").mkdir(exist_ok=True)
+
+    def image_outputs(i: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
+        """Training pairs of image i and, when refining, its lifted SIFT (each cached)."""
         im = train[i]
-        path = work / "pairs" / f"{i:06d}.npz"
-        key = _hash(kp_pairs, im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
-                    im.cam_from_world.t.tolist())
-        got = _cached(path, key)
-        if got is None:
+        view = (im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
+                im.cam_from_world.t.tolist())
+        p_path, p_key = work / "pairs" / f"{i:06d}.npz", _hash(kp_pairs, *view)
+        l_path, l_key = work / "lift" / f"{i:06d}.npz", _hash(kp_lift, *view)
+        got = _cached(p_path, p_key)
+        lifted = _cached(l_path, l_key) if lift_on else None
+        if got is None or (lift_on and lifted is None):
             f2d = extract_2d(load_image(im.path), cfg["features2d"])
-            pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz,
-                                 f2d.keypoints, cfg["trainingset"])
-            got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
-            _store(path, key, got)
-        return got
+            if got is None:
+                pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz,
+                                     f2d.keypoints, cfg["trainingset"])
+                got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
+                _store(p_path, p_key, got)
+            if lift_on and lifted is None:
+                idx, xyz = lift_keypoints(im.camera, im.cam_from_world, cloud_xyz,
+                                          f2d.keypoints, cfg["lift"])
+                lifted = {"xyz": xyz, "descriptors": quantize(f2d.descriptors[idx])}
+                _store(l_path, l_key, lifted)
+        return got, lifted
 
     descs, kp3s, imgs = [], [], []
+    views: list[tuple[np.ndarray, np.ndarray]] = []
     # SIFT and the z-buffer release the GIL for most of their time: two threads suffice
     with ThreadPoolExecutor(max_workers=2) as pool:
-        for i, got in enumerate(pool.map(image_pairs, range(len(train)))):
+        for i, (got, lifted) in enumerate(pool.map(image_outputs, range(len(train)))):
             say("training pairs", 0.3 + 0.4 * i / len(train))
             descs.append(got["desc2d"])
             kp3s.append(got["kp3d"])
             imgs.append(np.full(len(got["kp3d"]), i, np.int64))
+            if lifted is not None:
+                views.append((lifted["xyz"], lifted["descriptors"]))
+    lifted_db = (LiftedFeatures.from_views(views, [im.cam_from_world for im in train])
+                 if lift_on else None)
     pos_desc2d = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
     pos_kp3d = np.concatenate(kp3s).astype(np.int64)
     pos_image = np.concatenate(imgs)
@@ -183,9 +203,10 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
         "scene": {"path": str(Path(scene_dir).resolve()), "n_train_images": len(train),
                   "n_points": n_points},
         "stats": {"n_keypoints3d": int(len(kp_xyz)), "n_positives": int(len(pos_kp3d)),
-                  "n_negatives": int(len(neg_pos)), "stage_seconds": times},
+                  "n_negatives": int(len(neg_pos)), "stage_seconds": times,
+                  "n_lifted": int(len(lifted_db)) if lifted_db is not None else 0},
     }
-    version = save_map(out_dir, meta, kp_xyz, desc3d, matcher, cand)
+    version = save_map(out_dir, meta, kp_xyz, desc3d, matcher, cand, lifted_db)
     say("done", 1.0)
     return BuildReport(out_dir, version, n_points, int(len(kp_xyz)), len(train),
                        int(len(pos_kp3d)), int(len(neg_pos)), time.perf_counter() - t_all, times)

@@ -16,9 +16,10 @@ from typing import Any
 from core import localize_config
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.features import features2d, features3d
+from core.features import features2d, features3d, lift
 from core.matching import candidates, matcher, trainingset
 from core.pose import estimate as pose
+from core.pose import refine
 
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "features2d": features2d.DEFAULT_CONFIG,
@@ -27,6 +28,8 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "matcher": matcher.DEFAULT_CONFIG,
     "candidates": candidates.DEFAULT_CONFIG,
     "pose": pose.DEFAULT_CONFIG,
+    "lift": lift.DEFAULT_CONFIG,
+    "refine": refine.DEFAULT_CONFIG,
     "localize": localize_config.DEFAULT_CONFIG,
 }
 
@@ -62,6 +65,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # SIFT on queries scaled to 512 px (K follows): measured on the 7-Scenes development
         # queries, latency -20 % at the same accuracy (fewer, steadier keypoints)
         "localize": {"max_image_side": 512},
+        # guided refinement around the pose (core.pose.refine): beyond the paper
+        "refine": {"enabled": True},
     },
 }
 # The embedded demo map (`make serve`, the Docker image): the fast preset with its matcher

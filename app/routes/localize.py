@@ -27,7 +27,7 @@ router = APIRouter(tags=["localize"])
 Focal = Annotated[float, Form(gt=0, allow_inf_nan=False, description="focal length, pixels")]
 Size = Annotated[int | None, Form(gt=0, description="if given, must equal the image's")]
 
-_STAGES = ("features2d", "candidates", "matcher", "pose")
+_STAGES = ("features2d", "candidates", "matcher", "pose", "refine")
 
 
 def resolve_map(state: AppState, map_id: str | None) -> Map:
@@ -48,7 +48,7 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float]
             num_inliers=0, confidence=0.0, reason=res.reason or "no valid pose", **common)
     conf = float(res.confidence) if math.isfinite(res.confidence) else 0.0
     return LocalizeResponse(
-        success=True, reason=None, num_inliers=res.num_inliers,
+        success=True, reason=None, num_inliers=res.num_inliers, refined=res.refined,
         confidence=min(1.0, max(0.0, conf)), camera_center=pose.center.tolist(),
         cam_from_world=CamFromWorld(quaternion_wxyz=pose.quat_wxyz.tolist(),
                                     rotation=pose.R.tolist(), translation=pose.t.tolist()),

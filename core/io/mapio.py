@@ -5,6 +5,7 @@ array file) and .npz arrays loaded with ``allow_pickle=False``.
     MAP_DIR/keypoints3d.npz     xyz (N3, 3) float64 metres, descriptors (N3, D) float32
     MAP_DIR/matcher.npz         the Descriptor-Matcher's trees (core.matching.trees)
     MAP_DIR/candidates.npz      the fast preset's shortlist index (optional)
+    MAP_DIR/lifted.npz          lifted training SIFT for the guided refinement (optional)
 
 Writing is atomic: the map is assembled in a hidden sibling directory and renamed into place;
 an existing map is replaced only once the new one is complete.
@@ -31,6 +32,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
+from core.features.lift import LiftedFeatures
 from core.matching.candidates import CandidateIndex
 from core.matching.matcher import DescriptorMatcher
 
@@ -58,6 +60,7 @@ class Map:
     descriptors: np.ndarray
     matcher: DescriptorMatcher
     candidates: CandidateIndex | None
+    lifted: LiftedFeatures | None = None  # None: the map has no guided refinement database
 
     @property
     def config(self) -> dict[str, Any]:
@@ -89,7 +92,8 @@ def _sha256(data: bytes) -> str:
 
 
 def save_map(out_dir: Path, meta: dict[str, Any], xyz: np.ndarray, descriptors: np.ndarray,
-             matcher: DescriptorMatcher, candidates: CandidateIndex | None) -> str:
+             matcher: DescriptorMatcher, candidates: CandidateIndex | None,
+             lifted: LiftedFeatures | None = None) -> str:
     """Write a complete map atomically to ``out_dir``; returns its version string."""
     out_dir = Path(out_dir)
     check_map_id(out_dir.name)
@@ -101,6 +105,8 @@ def save_map(out_dir: Path, meta: dict[str, Any], xyz: np.ndarray, descriptors: 
     }
     if candidates is not None:
         files["candidates.npz"] = _npz_bytes(candidates.arrays())
+    if lifted is not None:
+        files["lifted.npz"] = _npz_bytes(lifted.arrays())
     version = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
     doc = dict(meta)
     doc.update({"format": FORMAT, "format_version": FORMAT_VERSION, "map_id": out_dir.name,
@@ -208,8 +214,11 @@ def load_map(map_dir: str | os.PathLike[str]) -> Map:
             doc["config"].get("candidates", {}))
         if candidates.kp3d.max() >= len(xyz):
             raise MapFormatError("candidate index names 3D keypoints the map does not have")
+    lifted = None
+    if "lifted.npz" in files:
+        lifted = LiftedFeatures.from_arrays(_load_npz(map_dir, "lifted.npz", files["lifted.npz"]))
     m = Map(str(doc.get("map_id", map_dir.name)), str(doc["version"]), doc,
-            xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates)
+            xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates, lifted)
     try:
         _ = m.resolved_config  # at load, not on the first query
     except (InvalidInputError, TypeError, AttributeError) as e:

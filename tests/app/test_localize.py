@@ -19,13 +19,13 @@ from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio
 
-STAGES = {"queue", "decode", "features2d", "candidates", "matcher", "pose", "total"}
+STAGES = {"queue", "decode", "features2d", "candidates", "matcher", "pose", "refine", "total"}
 
 
 async def test_localize_demo_queries_close_to_ground_truth(models: Path, demo: Demo) -> None:
     """Every pose the service reports is within 5 cm of the ground truth, and at least two of
     the three demo queries get one (the first always: `make serve` prints it as the demo)."""
-    localized = []
+    localized, refined = [], []
     async with serve(models) as (app, c):
         for q in demo.queries:
             r = await c.post("/localize", files=image_file(q.data), data=q.form())
@@ -51,7 +51,9 @@ async def test_localize_demo_queries_close_to_ground_truth(models: Path, demo: D
             back = cam_from_world_from_arkit(np.array(body["arkit_world_from_camera"]))
             np.testing.assert_allclose(back.R, pose.R, atol=1e-9)
             np.testing.assert_allclose(back.t, pose.t, atol=1e-9)
+            refined.append(body["refined"])
     assert demo.queries[0].path.name in localized and len(localized) >= 2, localized
+    assert any(refined), "the demo map refines (guided refinement on in its preset)"
 
 
 async def test_localize_jpeg_with_explicit_size_and_map_id(models: Path, demo: Demo) -> None:

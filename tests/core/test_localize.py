@@ -86,12 +86,13 @@ def test_inlier_pixels_are_in_the_input_image(small_map, max_side):
 
 def test_match_image_then_pose_is_localize_image(small_map):
     # the matching steps alone (what evaluations over pose seeds reuse) plus the pose stage
-    # give exactly localize_image's pose; another seed gives another sample of the same pose
+    # give exactly localize_image's pose without the guided refinement; another seed gives
+    # another sample of the same pose
     scene, map_dir = small_map
     m = load_map(map_dir)
     im = read_scene(scene).split("query")[1]
     img = load_image(im.path)
-    ov = {"localize": {"max_image_side": 480}}
+    ov = {"localize": {"max_image_side": 480}, "refine": {"enabled": False}}
     res = localize_image(m, img, im.camera, ov)
     mt = match_image(m, img, im.camera, ov)
     assert mt.camera.width == 480 and mt.input_camera == im.camera
@@ -141,3 +142,23 @@ def test_build_resumes_from_stage_outputs(small_map, tmp_path):
     other = SMALL_MATCHER | {"matcher": SMALL_MATCHER["matcher"] | {"seed": 1}}
     build_map(scene, tmp_path / "seed1", preset="fast", overrides=other, work_dir=work)
     assert (work / "matcher.npz").stat().st_mtime_ns != mtimes["matcher.npz"]
+
+
+def test_guided_refinement_sharpens_the_fast_pose(small_map):
+    """The fast preset stores lifted training SIFT and refines; off, the same map gives the
+    pose stage's pose, and a map without the database (built before it) still localizes."""
+    import dataclasses
+
+    scene, map_dir = small_map
+    m = load_map(map_dir)
+    assert m.lifted is not None and len(m.lifted) == m.meta["stats"]["n_lifted"] > 1000
+    on = evaluate(m, scene)
+    off = evaluate(m, scene, overrides={"refine": {"enabled": False}})
+    assert sum(q["refined"] for q in on["queries"]) >= 3
+    assert not any(q["refined"] for q in off["queries"])
+    assert on["summary"]["median_position_m"] < 0.5 * off["summary"]["median_position_m"]
+    assert on["summary"]["median_rotation_deg"] < off["summary"]["median_rotation_deg"]
+    legacy = dataclasses.replace(m, lifted=None)
+    im = read_scene(scene).split("query")[0]
+    res = localize_image(legacy, load_image(im.path), im.camera)
+    assert res.success and res.refinement is None and "refine" not in res.timings_ms

@@ -1,0 +1,157 @@
+"""Training-view SIFT lifted to 3D through the cloud's depth (the guided refinement's database).
+
+For each posed training image the cloud is z-buffered into the view (``zbuffer``: nearest
+point per pixel, rounded projections, as Depth Block Filtering uses). A SIFT keypoint at
+pixel (x, y) is lifted to the 3D point on its own ray at the depth of the front surface
+around it: in the ``window_px`` x ``window_px`` block at the keypoint, the z-buffer depths
+within ``front_rel`` (relative) of the nearest one are the front surface and their median is
+the depth; a keypoint with fewer than ``min_support`` such pixels (a hole) or whose block
+straddles a depth edge (the block median lies more than ``edge_rel`` behind the front) is not
+lifted. Lifting keeps the keypoint's exact sub-pixel ray, so the 3D point is as precise as the
+training pose and the cloud: no alpha-pixel pairing slack as in the training set.
+
+Stored per map (``lifted.npz``): ``xyz`` (L, 3) float64 metres, ``descriptors`` (L, 128)
+uint8 (the unit-norm SIFT descriptor times 512, clipped), ``image`` (L,) int32 training view
+index, and per view ``view_center`` (T, 3) metres and ``view_axis`` (T, 3) unit optical axis
+in the world frame (for choosing the views near a coarse pose).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+
+from core.config import merge_config
+from core.errors import InvalidInputError, MapFormatError
+from core.geometry import Camera, Pose
+from core.matching.trainingset import zbuffer
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "window_px": 5,        # block around a keypoint whose z-buffer depths are read (odd)
+    "front_rel": 0.03,     # depths within 3 % of the nearest one form the front surface
+    "edge_rel": 0.09,      # block median this far (relative) behind the front: depth edge, skip
+    "min_support": 3,      # front-surface pixels needed in the block
+}
+
+DESC_SCALE = 512.0  # unit-norm SIFT components are <= ~0.5: x 512 fits uint8 with little clipping
+
+
+def quantize(desc: np.ndarray) -> np.ndarray:
+    """Unit-norm float descriptors (N, D) -> uint8 (N, D)."""
+    return np.clip(np.rint(np.asarray(desc, np.float32) * DESC_SCALE), 0, 255).astype(np.uint8)
+
+
+def dequantize(desc: np.ndarray) -> np.ndarray:
+    """uint8 descriptors (N, D) -> float32 (N, D), renormalized to unit L2 norm."""
+    d = desc.astype(np.float32)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    w = cfg["window_px"]
+    if isinstance(w, bool) or not isinstance(w, int) or w < 1 or w % 2 == 0:
+        raise InvalidInputError(f"lift.window_px must be an odd integer >= 1, got {w!r}")
+    for key in ("front_rel", "edge_rel"):
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < 1:
+            raise InvalidInputError(f"lift.{key} must be in (0, 1), got {v!r}")
+    v = cfg["min_support"]
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise InvalidInputError(f"lift.min_support must be an integer >= 1, got {v!r}")
+
+
+def lift_keypoints(camera: Camera, pose: Pose, cloud_xyz: np.ndarray, keypoints: np.ndarray,
+                   config: Mapping[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Lift pixel keypoints (N, 2) of a view with ``cam_from_world`` ``pose`` to world points.
+
+    Returns ``(index, xyz)``: indices (L,) of the lifted keypoints and their points (L, 3)
+    metres (see the module docstring for the rule).
+    """
+    cfg = merge_config(DEFAULT_CONFIG, config, "lift")
+    check_config(cfg)
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    if len(kp) == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    depth = zbuffer(camera.K, pose, cloud_xyz, camera.width, camera.height)
+    r = int(cfg["window_px"]) // 2
+    u = np.rint(kp[:, 0]).astype(np.int64)
+    v = np.rint(kp[:, 1]).astype(np.int64)
+    off = np.arange(-r, r + 1)
+    uu = np.clip(u[:, None, None] + off[None, None, :], 0, camera.width - 1)
+    vv = np.clip(v[:, None, None] + off[None, :, None], 0, camera.height - 1)
+    block = np.sort(depth[vv, uu].reshape(len(kp), -1), axis=1)  # (N, w*w), inf = no point
+    rows = np.arange(len(kp))
+    zmin = block[:, 0]
+    n_finite = np.isfinite(block).sum(axis=1)
+    with np.errstate(invalid="ignore"):
+        support = (block <= zmin[:, None] * (1.0 + float(cfg["front_rel"]))).sum(axis=1)
+    support = np.minimum(support, n_finite)
+    z = block[rows, np.maximum(support - 1, 0) // 2]  # lower median of the front surface
+    med_all = block[rows, np.maximum(n_finite - 1, 0) // 2]  # of every depth in the block
+    ok = (n_finite > 0) & (support >= max(1, int(cfg["min_support"])))
+    with np.errstate(invalid="ignore"):
+        ok &= med_all - zmin <= float(cfg["edge_rel"]) * zmin
+    idx = np.flatnonzero(ok)
+    rays = np.column_stack([(kp[idx, 0] - camera.cx) / camera.fx,
+                            (kp[idx, 1] - camera.cy) / camera.fy, np.ones(len(idx))])
+    Xc = rays * z[idx, None]
+    return idx.astype(np.int64), (Xc - pose.t) @ pose.R  # R^T (Xc - t), row-wise
+
+
+@dataclass(frozen=True)
+class LiftedFeatures:
+    """The lifted training keypoints of a map (shapes in the module docstring)."""
+
+    xyz: np.ndarray
+    descriptors: np.ndarray
+    image: np.ndarray
+    view_center: np.ndarray
+    view_axis: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.xyz))
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """(T + 1,) start of each view's rows (rows are grouped by view, in view order)."""
+        return np.searchsorted(self.image, np.arange(len(self.view_center) + 1)).astype(np.int64)
+
+    @classmethod
+    def from_views(cls, views: list[tuple[np.ndarray, np.ndarray]], poses: list[Pose]
+                   ) -> LiftedFeatures:
+        """From per-view ``(xyz (L_i, 3), uint8 descriptors (L_i, D))`` and the views' poses."""
+        xyz = [np.asarray(x, np.float64).reshape(-1, 3) for x, _ in views]
+        desc = [np.asarray(d, np.uint8) for _, d in views]
+        img = [np.full(len(x), i, np.int32) for i, x in enumerate(xyz)]
+        dim = desc[0].shape[1] if desc else 128
+        return cls(np.concatenate(xyz) if xyz else np.zeros((0, 3)),
+                   np.concatenate(desc) if desc else np.zeros((0, dim), np.uint8),
+                   np.concatenate(img) if img else np.zeros(0, np.int32),
+                   np.array([p.center for p in poses]).reshape(-1, 3),
+                   np.array([p.R[2] for p in poses]).reshape(-1, 3))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"xyz": self.xyz, "descriptors": self.descriptors, "image": self.image,
+                "view_center": self.view_center, "view_axis": self.view_axis}
+
+    @classmethod
+    def from_arrays(cls, a: Mapping[str, np.ndarray]) -> LiftedFeatures:
+        """Validated load of ``arrays()``; raises MapFormatError on missing or bad arrays."""
+        try:
+            out = cls(np.asarray(a["xyz"], np.float64), np.asarray(a["descriptors"]),
+                      np.asarray(a["image"], np.int32), np.asarray(a["view_center"], np.float64),
+                      np.asarray(a["view_axis"], np.float64))
+        except KeyError as e:
+            raise MapFormatError(f"lifted.npz lacks array {e}") from e
+        n, t = len(out.xyz), len(out.view_center)
+        if out.xyz.shape != (n, 3) or out.descriptors.dtype != np.uint8 \
+                or out.descriptors.ndim != 2 or len(out.descriptors) != n \
+                or out.image.shape != (n,) or out.view_axis.shape != (t, 3) \
+                or (n and (out.image.min() < 0 or out.image.max() >= t
+                           or bool(np.any(np.diff(out.image) < 0)))):
+            raise MapFormatError("lifted.npz has the wrong shapes or view indices")
+        return out

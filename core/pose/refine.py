@@ -1,0 +1,229 @@
+"""Guided refinement: exact correspondences around the coarse pose (beyond the paper).
+
+The paper's matches pair a query keypoint with a 3D keypoint whose training projections lay
+within alpha = 5 px of a training SIFT keypoint, so even correct matches carry pixels of
+structural slack. After the paper's pose (MLESAC + P3P + refinement), this stage:
+
+1. takes the ``views`` training views nearest the coarse pose (camera centre distance plus
+   ``angle_weight_m`` metres per radian between optical axes, axes at most
+   ``max_view_angle_deg`` apart);
+2. projects their lifted SIFT keypoints (``core.features.lift``: each training keypoint on its
+   own ray at the cloud's depth) into the query with the coarse pose;
+3. matches every query keypoint to the lifted keypoints projected within ``radius_px`` of it
+   by SIFT descriptor distance: the best, if it beats the nearest one from another 3D place
+   (more than ``distinct_m`` away) by ``ratio``, one query keypoint per lifted keypoint;
+4. solves the pose from those matches with PoseLib LO-RANSAC (threshold ``threshold_px``,
+   Cauchy bundle adjustment), seeded with the coarse pose; ``rounds`` > 1 repeats 2-4 around
+   the new pose.
+
+The refined pose is kept only when it is at least as well supported as the coarse one, both
+scored on the same matches by the MSAC cost (truncated squared reprojection error, lower is
+better): ``sum min(e^2 / T^2, 1)`` over the learned matches (T = their pose threshold) plus
+the same over the guided matches (T = ``threshold_px``); a match behind the camera costs 1.
+So a refinement never returns a worse-supported pose than its input. (A count of inliers
+would not do: around a good coarse pose nearly every guided match is already an inlier.)
+
+Pixels and thresholds here are in the caller's (input) image.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import poselib
+from scipy.spatial import cKDTree
+
+from core.config import merge_config
+from core.errors import InvalidInputError
+from core.features.lift import LiftedFeatures, dequantize
+from core.geometry import Camera, Pose, project
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "enabled": False,        # off in the paper preset (the method as published)
+    "views": 8,              # training views whose lifted keypoints are matched
+    "max_view_angle_deg": 50.0,  # optical axes at most this far from the coarse pose's
+    "angle_weight_m": 1.0,   # view distance = centre distance + this many m per rad of axis angle
+    "radius_px": 12.0,       # search radius around each projection under the coarse pose, px
+    "neighbours": 16,        # lifted projections considered per query keypoint (nearest first)
+    "ratio": 0.85,           # best / second-best descriptor distance (second from elsewhere)
+    "distinct_m": 0.03,      # lifted points closer than this are the same place (no ratio test)
+    "max_descriptor_distance": 0.8,  # L2 distance of unit SIFT descriptors, at most
+    "threshold_px": 3.0,     # inlier threshold of the refined pose, px
+    "max_iterations": 1000,  # LO-RANSAC samples at most
+    "rounds": 1,             # guided matching + solve repeated around the new pose
+    "min_inliers": 20,       # fewer guided inliers: keep the coarse pose
+    "seed": 0,
+}
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """Outcome of ``refine_pose``. ``cam_from_world`` is the refined pose when ``accepted``,
+    else the input pose. ``num_matches`` guided matches, ``num_inliers`` of them within
+    ``threshold_px`` of the returned pose; ``cost_before`` / ``cost_after`` the MSAC cost
+    (module docstring; lower = better supported) of the input and the candidate pose, NaN
+    when no candidate was solved; ``reason`` when not accepted."""
+
+    cam_from_world: Pose
+    accepted: bool
+    num_matches: int
+    num_inliers: int
+    cost_before: float
+    cost_after: float
+    reason: str | None
+
+
+def check_config(cfg: Mapping[str, Any]) -> None:
+    pos = ("radius_px", "threshold_px", "distinct_m", "max_descriptor_distance",
+           "angle_weight_m", "max_view_angle_deg")
+    for key in pos:
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                or v < 0 or (v == 0 and key != "angle_weight_m"):
+            raise InvalidInputError(f"refine.{key} must be a positive number, got {v!r}")
+    r = cfg["ratio"]
+    if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r <= 1:
+        raise InvalidInputError(f"refine.ratio must be in (0, 1], got {r!r}")
+    for key, low in (("views", 1), ("neighbours", 2), ("max_iterations", 1), ("rounds", 1),
+                     ("min_inliers", 4), ("seed", 0)):
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < low:
+            raise InvalidInputError(f"refine.{key} must be an integer >= {low}, got {v!r}")
+    if not isinstance(cfg["enabled"], bool):
+        raise InvalidInputError("refine.enabled must be true or false")
+
+
+def nearest_views(lifted: LiftedFeatures, pose: Pose, cfg: Mapping[str, Any]) -> np.ndarray:
+    """Indices of the training views nearest ``pose`` (see the module docstring)."""
+    if len(lifted.view_center) == 0:
+        return np.zeros(0, np.int64)
+    cos = np.clip(lifted.view_axis @ pose.R[2], -1.0, 1.0)
+    ang = np.arccos(cos)
+    d = np.linalg.norm(lifted.view_center - pose.center, axis=1) + cfg["angle_weight_m"] * ang
+    ok = np.flatnonzero(ang <= math.radians(float(cfg["max_view_angle_deg"])))
+    return ok[np.argsort(d[ok], kind="stable")[: int(cfg["views"])]]
+
+
+def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, camera: Camera,
+                   lifted: LiftedFeatures, views: np.ndarray, cfg: Mapping[str, Any]
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Query keypoint indices (M,) and lifted 3D points (M, 3) matched around ``pose``."""
+    empty = (np.zeros(0, np.int64), np.zeros((0, 3)))
+    if len(views) == 0 or len(keypoints) == 0:
+        return empty
+    sel = np.concatenate([np.arange(lifted.offsets[v], lifted.offsets[v + 1]) for v in views])
+    uv, z = project(camera.K, pose, lifted.xyz[sel])
+    rad = float(cfg["radius_px"])
+    inside = (z > 0.05) & (uv[:, 0] > -rad) & (uv[:, 0] < camera.width + rad) \
+        & (uv[:, 1] > -rad) & (uv[:, 1] < camera.height + rad)
+    sel, uv = sel[inside], uv[inside]
+    if len(sel) < 2:
+        return empty
+    k = min(int(cfg["neighbours"]), len(sel))
+    dpx, j = cKDTree(uv).query(keypoints, k=k, distance_upper_bound=rad)
+    valid = np.isfinite(dpx)  # (N, k); j == len(sel) where missing
+    jj = np.where(valid, j, 0)
+    cand = sel[jj]  # (N, k) lifted indices
+    dq = np.asarray(descriptors, np.float32)
+    dl = dequantize(lifted.descriptors[cand.ravel()]).reshape(len(dq), k, -1)
+    d2 = np.maximum(2.0 - 2.0 * np.einsum("nd,nkd->nk", dq, dl), 0.0)
+    d2 = np.where(valid, d2, np.inf)
+    best = np.argmin(d2, axis=1)
+    rows = np.arange(len(dq))
+    b2 = d2[rows, best]
+    xb = lifted.xyz[cand[rows, best]]
+    far = np.linalg.norm(lifted.xyz[cand] - xb[:, None, :], axis=2) > float(cfg["distinct_m"])
+    s2 = np.where(far & valid, d2, np.inf).min(axis=1)
+    ratio2 = float(cfg["ratio"]) ** 2
+    ok = np.isfinite(b2) & (b2 <= float(cfg["max_descriptor_distance"]) ** 2)
+    ok &= ~np.isfinite(s2) | (b2 < ratio2 * s2)
+    i2 = np.flatnonzero(ok)
+    li = cand[i2, best[i2]]
+    order = np.argsort(b2[i2], kind="stable")  # one query keypoint per lifted keypoint
+    _, first = np.unique(li[order], return_index=True)
+    keep = np.sort(order[first])
+    return i2[keep].astype(np.int64), lifted.xyz[li[keep]]
+
+
+def _inliers(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float) -> int:
+    if len(uv) == 0:
+        return 0
+    p, z = project(camera.K, pose, X)
+    e2 = np.sum((p - uv) ** 2, axis=1)
+    return int(np.sum((z > 0) & (e2 < thr * thr)))
+
+
+def msac_cost(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float) -> float:
+    """``sum min(e^2 / thr^2, 1)`` over matches (N, 2) px <-> (N, 3) m; behind the camera: 1."""
+    if len(uv) == 0:
+        return 0.0
+    p, z = project(camera.K, pose, X)
+    e2 = np.sum((p - uv) ** 2, axis=1) / (thr * thr)
+    return float(np.sum(np.where((z > 0) & np.isfinite(e2), np.minimum(e2, 1.0), 1.0)))
+
+
+def _solve(uv: np.ndarray, X: np.ndarray, camera: Camera, init: Pose, cfg: Mapping[str, Any]
+           ) -> Pose | None:
+    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
+           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+    thr = float(cfg["threshold_px"])
+    ransac = {"max_reproj_error": thr, "max_iterations": int(cfg["max_iterations"]),
+              "min_iterations": min(50, int(cfg["max_iterations"])), "seed": int(cfg["seed"])}
+    bundle = {"loss_type": "CAUCHY", "loss_scale": thr / 2.0}
+    start = poselib.CameraPose()
+    start.R, start.t = init.R, init.t
+    pose, info = poselib.estimate_absolute_pose(uv, X, cam, ransac, bundle, start)
+    if int(info.get("num_inliers", 0)) == 0:
+        return None
+    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None
+    return Pose(R, t)
+
+
+def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, camera: Camera,
+                lifted: LiftedFeatures, config: Mapping[str, Any] | None = None,
+                learned: tuple[np.ndarray, np.ndarray, float] | None = None) -> Refinement:
+    """Refine ``coarse`` (cam_from_world) of a query with SIFT ``keypoints`` (N, 2) px and unit
+    ``descriptors`` (N, 128) in the image of ``camera`` against a map's ``lifted`` keypoints.
+
+    ``learned``: the learned matches' (points2d (M, 2) px in the same image, points3d (M, 3)
+    m, inlier threshold px) for the support comparison.
+    """
+    cfg = merge_config(DEFAULT_CONFIG, config, "refine")
+    check_config(cfg)
+    kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
+    l2, l3, lthr = learned if learned is not None else (np.zeros((0, 2)), np.zeros((0, 3)), 1.0)
+    thr = float(cfg["threshold_px"])
+    pose = coarse
+    uv = X = np.zeros((0, 2))
+    for _ in range(int(cfg["rounds"])):
+        views = nearest_views(lifted, pose, cfg)
+        i2, X = guided_matches(pose, kp, descriptors, camera, lifted, views, cfg)
+        uv = kp[i2]
+        if len(uv) < int(cfg["min_inliers"]):
+            break
+        found = _solve(uv, X, camera, pose, cfg)
+        if found is None:
+            break
+        pose = found
+    nan = float("nan")
+    if len(uv) < int(cfg["min_inliers"]) or pose is coarse:
+        n_in = _inliers(coarse, uv, X, camera, thr) if len(uv) else 0
+        return Refinement(coarse, False, len(uv), n_in, nan, nan,
+                          f"too few guided matches ({len(uv)})")
+    before = msac_cost(coarse, l2, l3, camera, lthr) + msac_cost(coarse, uv, X, camera, thr)
+    after = msac_cost(pose, l2, l3, camera, lthr) + msac_cost(pose, uv, X, camera, thr)
+    n_after = _inliers(pose, uv, X, camera, thr)
+    n_before = _inliers(coarse, uv, X, camera, thr)
+    if n_after < int(cfg["min_inliers"]):
+        return Refinement(coarse, False, len(uv), n_before, before, after,
+                          f"too few guided inliers ({n_after})")
+    if after > before:
+        return Refinement(coarse, False, len(uv), n_before, before, after,
+                          "refined pose less supported than the coarse one")
+    return Refinement(pose, True, len(uv), n_after, before, after, None)

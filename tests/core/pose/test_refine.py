@@ -1,0 +1,113 @@
+"""Guided refinement on known geometry: lifted points with exact projections."""
+
+import numpy as np
+import pytest
+
+from core.errors import InvalidInputError
+from core.features.lift import LiftedFeatures, quantize
+from core.geometry import Camera, Pose, project
+from core.metrics import pose_errors
+from core.pose.refine import msac_cost, nearest_views, refine_pose
+from core.synthetic import look_pose
+
+CAM = Camera(500.0, 500.0, 319.5, 239.5, 640, 480)
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    import cv2
+
+    R, _ = cv2.Rodrigues(np.asarray(axis, float) / np.linalg.norm(axis) * np.radians(deg))
+    return R
+
+
+def _scene(rng: np.random.Generator, n: int = 1500):
+    """Points on two walls 2-4 m in front of a camera, 6 training views around it."""
+    truth = look_pose(np.array([0.0, 0.0, 1.5]), 0.0, 0.0, 0.0)  # looking along +x
+    pts = np.column_stack([rng.uniform(2.0, 4.0, n), rng.uniform(-1.5, 1.5, n),
+                           rng.uniform(0.5, 2.5, n)])
+    desc = rng.normal(size=(n, 128)).astype(np.float32)
+    desc = np.abs(desc) / np.linalg.norm(desc, axis=1, keepdims=True)
+    views, poses = [], []
+    for k in range(6):
+        c = np.array([0.0, 0.0, 1.5]) + rng.normal(0, 0.15, 3)
+        pose = look_pose(c, rng.normal(0, 0.1), rng.normal(0, 0.05), 0.0)
+        poses.append(pose)
+        sel = np.arange(k, n, 6)  # each view sees a sixth of the points
+        views.append((pts[sel], quantize(desc[sel])))
+    lifted = LiftedFeatures.from_views(views, poses)
+    uv, z = project(CAM.K, truth, pts)
+    vis = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+    return truth, pts[vis], uv[vis], desc[vis], lifted
+
+
+def _perturb(pose: Pose, deg: float, metres: float) -> Pose:
+    R = _rot([0.3, 1.0, -0.2], deg) @ pose.R
+    c = pose.center + np.array([metres, -metres, metres * 0.5])
+    return Pose(R, -R @ c)
+
+
+def test_recovers_the_exact_pose_from_a_perturbed_one():
+    rng = np.random.default_rng(0)
+    truth, _, uv, desc, lifted = _scene(rng)
+    kp = uv + rng.normal(0, 0.05, uv.shape)
+    coarse = _perturb(truth, 0.4, 0.02)  # ~6-8 px off at 2-4 m
+    before = pose_errors(coarse, truth)
+    ref = refine_pose(coarse, kp, desc, CAM, lifted, {"enabled": True})
+    assert ref.accepted and ref.reason is None
+    err = pose_errors(ref.cam_from_world, truth)
+    assert before[0] > 0.02 and err[0] < 1e-3 and err[1] < 0.01
+    assert ref.num_inliers >= 0.9 * len(uv)
+    assert ref.cost_after <= ref.cost_before
+
+
+def test_never_returns_a_worse_supported_pose():
+    """Learned matches that fit the coarse pose exactly, guided matches that fit another pose:
+    the other pose costs more on the union, so the coarse pose is kept."""
+    rng = np.random.default_rng(1)
+    truth, pts, uv, desc, lifted = _scene(rng)
+    shifted = _perturb(truth, 0.3, 0.03)  # 5-10 px away
+    kp, _ = project(CAM.K, shifted, pts[:400])  # a few query keypoints agree with `shifted`
+    learned = (uv, pts, 4.0)  # ... many learned matches with `truth`
+    ref = refine_pose(truth, kp, desc[:400], CAM, lifted, {"enabled": True}, learned)
+    assert not ref.accepted and ref.cam_from_world is truth
+    assert ref.cost_after > ref.cost_before
+    assert "less supported" in (ref.reason or "")
+    for seed in range(4):  # and whenever a pose is accepted, it costs no more
+        r = np.random.default_rng(10 + seed)
+        coarse = _perturb(truth, r.uniform(0.1, 0.5), r.uniform(0.0, 0.03))
+        out = refine_pose(coarse, uv + r.normal(0, 0.5, uv.shape), desc, CAM, lifted,
+                          {"enabled": True}, (uv[:300], pts[:300], 8.0))
+        assert out.accepted == (out.cam_from_world is not coarse)
+        if out.accepted:
+            c_in = msac_cost(coarse, uv[:300], pts[:300], CAM, 8.0)
+            c_out = msac_cost(out.cam_from_world, uv[:300], pts[:300], CAM, 8.0)
+            assert out.cost_after <= out.cost_before and c_out <= c_in + out.num_matches
+
+
+def test_too_few_guided_matches_keeps_the_coarse_pose():
+    rng = np.random.default_rng(2)
+    truth, _, uv, desc, lifted = _scene(rng)
+    far = look_pose(np.array([0.0, 0.0, 1.5]), np.pi, 0.0, 0.0)  # looking away: nothing near
+    ref = refine_pose(far, uv, desc, CAM, lifted, {"enabled": True})
+    assert not ref.accepted and ref.cam_from_world is far and ref.num_matches == 0
+    assert "too few guided matches" in (ref.reason or "")
+
+
+def test_nearest_views_prefers_close_aligned_cameras():
+    a = look_pose(np.zeros(3), 0.0, 0.0, 0.0)
+    b = look_pose(np.array([0.5, 0.0, 0.0]), 0.0, 0.0, 0.0)
+    c = look_pose(np.array([0.05, 0.0, 0.0]), np.pi, 0.0, 0.0)  # close but looking back
+    lifted = LiftedFeatures.from_views([(np.zeros((0, 3)), np.zeros((0, 128), np.uint8))] * 3,
+                                       [b, c, a])
+    got = nearest_views(lifted, a, {"views": 2, "max_view_angle_deg": 50.0,
+                                    "angle_weight_m": 1.0})
+    assert got.tolist() == [2, 0]
+
+
+@pytest.mark.parametrize("bad", [{"radius_px": 0}, {"ratio": 1.5}, {"views": 0},
+                                 {"threshold_px": float("nan")}, {"enabled": "yes"}])
+def test_bad_config_is_rejected(bad):
+    rng = np.random.default_rng(3)
+    truth, _, uv, desc, lifted = _scene(rng, n=60)
+    with pytest.raises(InvalidInputError, match="refine"):
+        refine_pose(truth, uv, desc, CAM, lifted, {"enabled": True} | bad)
