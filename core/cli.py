@@ -38,10 +38,16 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
 
 
 def cmd_demo_scene(a: argparse.Namespace) -> int:
-    from core.synthetic import make_demo_scene
+    if a.realistic:
+        from core.realistic import make_realistic_scene
 
-    make_demo_scene(Path(a.scene), seed=a.seed)
-    print(f"wrote demo scene to {a.scene}", file=sys.stderr)
+        make_realistic_scene(Path(a.scene), seed=a.seed)
+    else:
+        from core.synthetic import make_demo_scene
+
+        make_demo_scene(Path(a.scene), seed=a.seed)
+    kind = "realistic synthetic" if a.realistic else "demo"
+    print(f"wrote {kind} scene to {a.scene}", file=sys.stderr)
     return 0
 
 
@@ -101,6 +107,9 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo-scene", help="write the synthetic demo scene")
     s.add_argument("scene")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--realistic", action="store_true",
+                   help="a real scan's nuisances: cloud noise, colour offset, training pose "
+                        "error, query photometry, distant query views (core/realistic.py)")
     s.set_defaults(fn=cmd_demo_scene)
     s = sub.add_parser("build-map", help="build a map from a scene's train split")
     s.add_argument("scene")

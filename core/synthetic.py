@@ -247,9 +247,16 @@ def _inside_boxes(p: np.ndarray, boxes: np.ndarray, skip: int, eps: float = 1e-6
     return out
 
 
-def make_cloud(world: World, spacing: float) -> PointCloud:
-    """Grid points every ``spacing`` m on all visible surface, coloured from the textures."""
+def make_cloud(world: World, spacing: float, normal_noise_m: float = 0.0,
+               color_offset: np.ndarray | None = None, rng: np.random.Generator | None = None
+               ) -> PointCloud:
+    """Grid points every ``spacing`` m on all visible surface, coloured from the textures.
+
+    Optionally (core.realistic): Gaussian noise of sd ``normal_noise_m`` along each face's
+    normal (drawn from ``rng``), and colours sampled ``color_offset`` (3,) m away in-plane."""
     xyz, rgb = [], []
+    rng = rng if rng is not None else np.random.default_rng(0)
+    off = np.zeros(3) if color_offset is None else np.asarray(color_offset, float)
     for f in world.faces:
         na, nb = max(1, int(f.size[0] / spacing)), max(1, int(f.size[1] / spacing))
         ga = (np.arange(na) + 0.5) * (f.size[0] / na)
@@ -257,8 +264,11 @@ def make_cloud(world: World, spacing: float) -> PointCloud:
         A, B = (g.ravel() for g in np.meshgrid(ga, gb))
         p = f.origin + A[:, None] * f.u + B[:, None] * f.v
         keep = ~_inside_boxes(p, world.boxes, f.box)
-        xyz.append(p[keep])
-        rgb.append(_sample(f.texture, A[keep] * f.res - 0.5, B[keep] * f.res - 0.5))
+        A, B, p = A[keep] + off @ f.u, B[keep] + off @ f.v, p[keep]
+        if normal_noise_m > 0:
+            p = p + rng.normal(0, normal_noise_m, (len(p), 1)) * f.normal
+        xyz.append(p)
+        rgb.append(_sample(f.texture, A * f.res - 0.5, B * f.res - 0.5))
     return PointCloud(np.concatenate(xyz), np.concatenate(rgb))
 
 
@@ -292,11 +302,12 @@ def _good_view(world: World, cam: Camera, pose: Pose) -> bool:
     return bool(np.median(depth) > _MIN_VIEW_DEPTH)
 
 
-def make_cameras(world: World, cam: Camera, cfg: Mapping[str, Any], seed: int
-                 ) -> tuple[list[Pose], list[Pose]]:
+def make_cameras(world: World, cam: Camera, cfg: Mapping[str, Any], seed: int,
+                 query_yaw_sd: float = 0.12) -> tuple[list[Pose], list[Pose]]:
     """Train poses on a loop around the room centre (half looking out, half across the
-    room), query poses offset 10-30 cm from a train camera. Raises InvalidInputError if
-    the occluders leave no room for the trajectory."""
+    room), query poses offset ``query_offset`` from a train camera, their view direction
+    jittered by ``query_yaw_sd`` rad. Raises InvalidInputError if the occluders leave no
+    room for the trajectory."""
     rng = np.random.default_rng([seed, 2])
     room = world.room
     centre = room / 2
@@ -334,7 +345,7 @@ def make_cameras(world: World, cam: Camera, cfg: Mapping[str, Any], seed: int
             if not (lo_off <= near <= hi_off and _clearance(c, world) > 0.2):
                 continue
             fwd = trains[k].R[2]
-            yaw = np.arctan2(fwd[1], fwd[0]) + rng.normal(0, 0.12)
+            yaw = np.arctan2(fwd[1], fwd[0]) + rng.normal(0, query_yaw_sd)
             pitch = np.arcsin(np.clip(fwd[2], -1, 1)) + rng.normal(0, 0.08)
             pose = look_pose(c, yaw, pitch, rng.normal(0, 0.05))
             if _good_view(world, cam, pose):
@@ -345,7 +356,7 @@ def make_cameras(world: World, cam: Camera, cfg: Mapping[str, Any], seed: int
     return trains, queries
 
 
-def _check_config(cfg: Mapping[str, Any]) -> None:
+def check_config(cfg: Mapping[str, Any]) -> None:
     try:
         room = np.asarray(cfg["room_size"], float)
         boxes = [np.asarray([b["min"], b["max"]], float) for b in cfg["occluders"]]
@@ -376,7 +387,7 @@ def make_demo_scene(dst: Path, seed: int = 0, config: Mapping[str, Any] | None =
     non-None ``config["seed"]`` replaces ``seed``. Same seed and config, same bytes.
     """
     cfg = merge_config(DEFAULT_CONFIG, config, "synthetic")
-    _check_config(cfg)
+    check_config(cfg)
     if cfg["seed"] is not None:
         seed = int(cfg["seed"])
     dst = Path(dst)
