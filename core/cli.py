@@ -33,7 +33,13 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
     rep = import_7scenes(Path(a.src), Path(a.scene), parse_slice(a.train), parse_slice(a.query),
                          voxel_size=a.voxel_size, color_baseline=a.color_baseline,
                          progress=_progress)
-    print(json.dumps(rep.__dict__, default=str))
+    out = dict(rep.__dict__)
+    if a.icp_reference:
+        from core.io.importers.reference import add_icp_references
+
+        out["icp_reference"] = add_icp_references(Path(a.scene), Path(a.src),
+                                                  progress=_progress)
+    print(json.dumps(out, default=str))
     return 0
 
 
@@ -85,7 +91,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     from core.metrics import format_table
 
     m = load_map(a.map_dir)
-    res = evaluate(m, a.scene, split=a.split, progress=_progress)
+    res = evaluate(m, a.scene, split=a.split, progress=_progress, reference=a.reference)
     print(format_table(res["summary"]))
     if a.json:
         Path(a.json).write_text(json.dumps(_json_safe(res), indent=1))
@@ -101,6 +107,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--train", required=True, help="frame slice A:B:STEP")
     s.add_argument("--query", required=True, help="frame slice C:D:STEP")
     s.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
+    s.add_argument("--no-icp-reference", dest="icp_reference", action="store_false",
+                   help="skip the map-consistent reference poses of the queries (each query's "
+                        "depth aligned to the cloud by ICP; evaluate --reference map_icp)")
     s.add_argument("--no-color-baseline", dest="color_baseline", action="store_false",
                    help="ignore the IR-RGB baseline: write the depth-camera pose")
     s.set_defaults(fn=cmd_import_7scenes)
@@ -130,6 +139,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("scene")
     s.add_argument("--split", default="query")
     s.add_argument("--json", help="write summary + per-query records here")
+    s.add_argument("--reference", default="dataset",
+                   help="poses scored against: dataset (cameras.json) or a named reference, "
+                        "e.g. map_icp (written by import-7scenes)")
     s.set_defaults(fn=cmd_evaluate)
     return p
 

@@ -16,16 +16,22 @@ from core.metrics import pose_errors, summarize
 
 def evaluate(m: Map, scene_dir: str | Path, split: str = "query",
              overrides: Mapping[str, Any] | None = None,
-             progress: Callable[[str, float], None] | None = None, every: int = 1
-             ) -> dict[str, Any]:
+             progress: Callable[[str, float], None] | None = None, every: int = 1,
+             reference: str = "dataset") -> dict[str, Any]:
     """Localize every ``every``-th image of the split. Returns {"summary": ...,
-    "queries": [...]}; latency is in-process, decode included."""
+    "queries": [...]}; latency is in-process, decode included. ``reference``: the poses
+    scored against, the dataset's (``cam_from_world``) or a named reference of every image
+    (e.g. ``map_icp``: the frame's depth aligned to the cloud, core.io.importers.reference)."""
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
         raise InvalidInputError(f"every must be a positive integer, got {every!r}")
     scene = read_scene(scene_dir)
     images = scene.split(split)[::every]
     if not images:
         raise SceneFormatError(f"the scene has no images in split {split!r}")
+    lacking = [im.file for im in images if im.reference(reference) is None]
+    if lacking:
+        raise SceneFormatError(f"{len(lacking)} images have no {reference!r} reference pose, "
+                               f"e.g. {lacking[0]}")
     records, pos, rot, lat, ok = [], [], [], [], []
     for i, im in enumerate(images):
         if progress:
@@ -34,7 +40,9 @@ def evaluate(m: Map, scene_dir: str | Path, split: str = "query",
         img = load_image(im.path)
         res = localize_image(m, img, im.camera, overrides)
         ms = (time.perf_counter() - t0) * 1e3
-        gt = im.cam_from_world
+        gt = im.reference(reference)
+        if gt is None:  # checked above
+            raise SceneFormatError(f"{im.file} has no {reference!r} reference pose")
         dp, dr = pose_errors(gt, res.cam_from_world if res.success else None)
         rec = {"file": im.file, "position_error_m": dp, "rotation_error_deg": dr,
                "latency_ms": ms} | res.to_dict()

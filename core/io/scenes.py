@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -21,13 +21,21 @@ from core.geometry import Camera, Pose, check_array
 
 @dataclass(frozen=True)
 class SceneImage:
-    """One posed image of a scene. ``path`` is absolute; ``file`` as named in cameras.json."""
+    """One posed image of a scene. ``path`` is absolute; ``file`` as named in cameras.json.
+    ``references``: other reference poses of the image by name (cameras.json's optional
+    ``references`` key, e.g. ``map_icp`` from core.io.importers.reference)."""
 
     file: str
     path: Path
     split: str
     camera: Camera
     cam_from_world: Pose
+    references: dict[str, Pose] = field(default_factory=dict)
+
+    def reference(self, name: str) -> Pose | None:
+        """The pose to score against: ``"dataset"`` (cam_from_world) or a named reference
+        (None when this image has none of that name)."""
+        return self.cam_from_world if name == "dataset" else self.references.get(name)
 
 
 @dataclass(frozen=True)
@@ -105,6 +113,12 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
         width, height = int(rec["width"]), int(rec["height"])
         split = str(rec.get("split", "train"))
         camera = Camera.from_K(K, width, height)
+        refs = rec.get("references") or {}
+        if not isinstance(refs, dict):
+            raise SceneFormatError(f"cameras.json images[{i}].references must be an object")
+        references = {str(k): Pose(check_array(f"images[{i}].references.{k}.R", v["R"], (3, 3)),
+                                   check_array(f"images[{i}].references.{k}.t", v["t"], (3,)))
+                      for k, v in refs.items()}
     except KeyError as e:
         raise SceneFormatError(f"cameras.json images[{i}] lacks key {e}") from e
     except (TypeError, ValueError) as e:
@@ -114,7 +128,7 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
     path = Path(os.path.normpath(base / file))
     if base not in path.parents:
         raise SceneFormatError(f"images[{i}].file escapes the scene directory: {file}")
-    return SceneImage(file, path, split, camera, Pose(R, t))
+    return SceneImage(file, path, split, camera, Pose(R, t), references)
 
 
 def read_scene(root: str | os.PathLike[str]) -> Scene:
