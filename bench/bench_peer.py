@@ -11,8 +11,14 @@ guided refinement on) and ``norefine`` (``{"refine": {"enabled": false}}``), eac
 (``peer_sift_lift.py``, deterministic) runs once on the same scene dir and its per-query
 errors are scored by the same summary. ``--variants`` replaces the two variants.
 
-Prints a table (median position / rotation, P25 / P75 / P90 position, within 2 / 5 / 10 cm
-at 5 deg, localized) and writes JSON with per-query errors.
+Every method is scored against the dataset's poses and, where every query has one, against
+the map-consistent reference ``map_icp`` (each query's depth aligned to the cloud by ICP,
+written by ``scanloc import-7scenes``). The peer reports errors only, so for ``map_icp`` it
+runs a second time on a copy of the scene dir (cloud and images linked) whose query poses are
+the references; its training side is unchanged.
+
+Prints a table per reference (median position / rotation, P25 / P75 / P90 position, within
+2 / 5 / 10 cm at 5 deg, localized) and writes JSON with per-query errors.
 """
 
 from __future__ import annotations
@@ -52,12 +58,48 @@ def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
     return out
 
 
-def run_peer(peer: Path, scene: str, every: int) -> list[dict]:
+def run_peer(peer: Path, scene: str, every: int, reference: str = "dataset") -> list[dict]:
+    """The peer's per-query records on ``scene``, scored against ``reference``."""
     with tempfile.TemporaryDirectory() as tmp:
+        if reference != "dataset":
+            scene = str(_reference_scene(Path(scene), Path(tmp) / "scene", reference))
         out = Path(tmp) / "peer.json"
         cmd = [sys.executable, str(peer), scene, "--json", str(out), "--query-step", str(every)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())["queries"]
+
+
+def _reference_scene(src: Path, dst: Path, reference: str) -> Path:
+    """A copy of scene ``src`` at ``dst`` (cloud and images symlinked) whose query poses are
+    their ``reference`` poses."""
+    dst.mkdir(parents=True)
+    (dst / "cloud.ply").symlink_to((src / "cloud.ply").resolve())
+    (dst / "images").symlink_to((src / "images").resolve())
+    doc = json.loads((src / "cameras.json").read_text())
+    for rec in doc["images"]:
+        if rec.get("split") == "query":
+            ref = rec["references"][reference]
+            rec["R"], rec["t"] = ref["R"], ref["t"]
+    (dst / "cameras.json").write_text(json.dumps(doc))
+    return dst
+
+
+def references_of(images: list) -> list[str]:
+    """``dataset`` and every named reference that all the images have."""
+    names = set.intersection(*(set(im.references) for im in images)) if images else set()
+    return ["dataset", *sorted(names)]
+
+
+def print_table(title: str, rows: list[tuple[str, dict]]) -> None:
+    print(f"\n{title}")
+    print(f"{'method':20s} {'med cm':>7s} {'med deg':>8s} {'P25':>6s} {'P75':>6s} {'P90':>7s} "
+          f"{'<2cm':>5s} {'<5cm':>5s} {'<10cm':>5s} {'loc':>5s} {'p50 ms':>7s}")
+    for name, s in rows:
+        print(f"{name:20s} {s['median_position_cm']:7.2f} {s['median_rotation_deg']:8.3f} "
+              f"{s['p25_position_cm']:6.2f} {s['p75_position_cm']:6.2f} "
+              f"{s['p90_position_cm']:7.2f} {s['within_2cm_5deg']:5.2f} "
+              f"{s['within_5cm_5deg']:5.2f} {s['within_10cm_5deg']:5.2f} {s['localized']:5.2f} "
+              f"{s.get('latency_p50_ms', float('nan')):7.1f}")
 
 
 def main() -> int:
@@ -77,58 +119,64 @@ def main() -> int:
     scene, images = scene_images(a)
     if a.split != "query" and not a.no_peer:
         sys.exit("the peer localizes the query split only: use --split query or --no-peer")
+    refs = references_of(images)
     m = load_map(a.map)
     imgs = [load_image(im.path) for im in images]
     localize_image(m, imgs[0], images[0].camera)  # warm-up (JIT, caches)
     res: dict = {"machine": {"platform": platform.platform(), "python": sys.version.split()[0]},
                  "map": a.map, "scene": a.scene, "every": a.every, "seeds": a.seeds,
-                 "methods": {}}
-    rows = []
+                 "references": refs, "methods": {}}
+    rows: dict[str, list[tuple[str, dict]]] = {r: [] for r in refs}
     for name, ov in variants.items():
-        per_seed, queries = [], []
+        per_seed: dict[str, list[dict]] = {r: [] for r in refs}
+        queries = []
         for s in range(a.seeds):
             over = {**ov, "pose": {**ov.get("pose", {}), "seed": s}}
-            pos, rot, lat = [], [], []
+            errs: dict[str, list[tuple[float, float]]] = {r: [] for r in refs}
+            lat = []
             for im, img in zip(images, imgs, strict=True):
                 t0 = time.perf_counter()
                 r = localize_image(m, img, im.camera, over)
                 lat.append((time.perf_counter() - t0) * 1e3)
-                dp, dr = pose_errors(im.cam_from_world, r.cam_from_world if r.success else None)
-                pos.append(dp)
-                rot.append(dr)
+                est = r.cam_from_world if r.success else None
+                for ref in refs:
+                    gt = im.reference(ref)
+                    errs[ref].append(pose_errors(gt, est) if gt is not None else (math.inf,) * 2)
                 if s == 0:
-                    queries.append({"file": im.file, "position_m": dp, "rotation_deg": dr,
+                    queries.append({"file": im.file, "errors": {k: v[-1] for k, v in errs.items()},
                                     "refined": r.refined, "inliers": r.num_inliers,
                                     "latency_ms": lat[-1], "timings_ms": r.timings_ms})
-            sm = summary(np.array(pos), np.array(rot))
-            sm["latency_p50_ms"] = float(np.percentile(lat, 50))
-            sm["latency_p95_ms"] = float(np.percentile(lat, 95))
-            per_seed.append(sm)
-        mean = {k: float(np.mean([p[k] for p in per_seed])) for k in per_seed[0]}
-        res["methods"][f"scanloc-{name}"] = {"overrides": ov, "summary": mean,
-                                             "per_seed": per_seed, "queries": queries}
-        rows.append((f"scanloc-{name}", mean))
+            for ref in refs:
+                e = np.array(errs[ref])
+                sm = summary(e[:, 0], e[:, 1])
+                sm["latency_p50_ms"] = float(np.percentile(lat, 50))
+                sm["latency_p95_ms"] = float(np.percentile(lat, 95))
+                per_seed[ref].append(sm)
+        entry: dict = {"overrides": ov, "queries": queries, "summary": {}, "per_seed": per_seed}
+        for ref in refs:
+            mean = {k: float(np.mean([p[k] for p in per_seed[ref]])) for k in per_seed[ref][0]}
+            entry["summary"][ref] = mean
+            rows[ref].append((f"scanloc-{name}", mean))
+        res["methods"][f"scanloc-{name}"] = entry
         print(f"  {name}: done", file=sys.stderr)
     if not a.no_peer:
-        t0 = time.perf_counter()
-        pq = run_peer(Path(a.peer), a.scene, a.every)
+        entry = {"summary": {}, "queries": {}}
         files = [im.file for im in images]
-        by_file = {q["file"]: q for q in pq}
-        pos = np.array([by_file[f]["pos_m"] if by_file[f]["ok"] else math.inf for f in files])
-        rot = np.array([by_file[f]["rot_deg"] if by_file[f]["ok"] else math.inf for f in files])
-        sm = summary(pos, rot)
-        sm["latency_p50_ms"] = float(np.median([by_file[f]["s"] for f in files]) * 1e3)
-        res["methods"]["peer"] = {"summary": sm, "queries": pq,
-                                  "seconds": time.perf_counter() - t0}
-        rows.append(("peer", sm))
-    print(f"{'method':20s} {'med cm':>7s} {'med deg':>8s} {'P25':>6s} {'P75':>6s} {'P90':>7s} "
-          f"{'<2cm':>5s} {'<5cm':>5s} {'<10cm':>5s} {'loc':>5s} {'p50 ms':>7s}")
-    for name, s in rows:
-        print(f"{name:20s} {s['median_position_cm']:7.2f} {s['median_rotation_deg']:8.3f} "
-              f"{s['p25_position_cm']:6.2f} {s['p75_position_cm']:6.2f} "
-              f"{s['p90_position_cm']:7.2f} {s['within_2cm_5deg']:5.2f} "
-              f"{s['within_5cm_5deg']:5.2f} {s['within_10cm_5deg']:5.2f} {s['localized']:5.2f} "
-              f"{s.get('latency_p50_ms', float('nan')):7.1f}")
+        for ref in refs:
+            by_file = {q["file"]: q for q in run_peer(Path(a.peer), a.scene, a.every, ref)}
+            pos = np.array([by_file[f]["pos_m"] if by_file[f]["ok"] else math.inf
+                            for f in files])
+            rot = np.array([by_file[f]["rot_deg"] if by_file[f]["ok"] else math.inf
+                            for f in files])
+            sm = summary(pos, rot)
+            sm["latency_p50_ms"] = float(np.median([by_file[f]["s"] for f in files]) * 1e3)
+            entry["summary"][ref] = sm
+            entry["queries"][ref] = list(by_file.values())
+            rows[ref].append(("peer", sm))
+        res["methods"]["peer"] = entry
+    for ref in refs:
+        print_table(f"against the {ref} poses ({len(images)} queries, scanloc over "
+                    f"{a.seeds} seeds)", rows[ref])
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1, default=float))
     return 0
