@@ -71,7 +71,14 @@ def scale_query(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.nd
     s = max_side / max(h, w) if max_side and max(h, w) > max_side else 1.0
     if s == 1.0:
         return image, camera
-    img = cv2.resize(image, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+    size = (round(w * s), round(h * s))
+    if min(size) < 1:
+        raise InvalidInputError(
+            f"image {w}x{h} has an extreme aspect ratio: downscaled to a longer side of "
+            f"{max_side} px (localize.max_image_side) its shorter side of {min(h, w)} px "
+            f"would be {min(h, w) * s:.3g} px, which rounds to 0", field="image", width=w,
+            height=h, max_image_side=max_side)
+    img = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     # pixel centres at integers: x' = (x + 0.5) * s - 0.5
     cam = Camera(camera.fx * s, camera.fy * s, (camera.cx + 0.5) * s - 0.5,
                  (camera.cy + 0.5) * s - 0.5, img.shape[1], img.shape[0])

@@ -214,3 +214,18 @@ def test_png_bomb_is_valid_png() -> None:
     info = inspect(png_bomb(7, 5), max_pixels=100)
     assert (info.format, info.width, info.height) == ("png", 7, 5)
     assert np.prod([info.width, info.height]) == 35
+
+
+@pytest.mark.parametrize("w,h", [(1024, 1), (2050, 2), (1, 1024)])
+async def test_extreme_aspect_ratio_is_400_not_500(models: Path, w: int, h: int) -> None:
+    """Issue 12: downscaling to the fast preset's 512 px gave a 0-px side and cv2.resize
+    raised (500); the error now says why."""
+    rng = np.random.default_rng(0)
+    png = cv2.imencode(".png", rng.integers(0, 256, (h, w, 3), dtype=np.uint8))[1].tobytes()
+    form = {"fx": "500", "fy": "500", "cx": "0", "cy": "0"}
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(png), data=form)
+    err = assert_error(r, 400, "invalid_input")
+    assert "aspect ratio" in err["message"] and "rounds to 0" in err["message"]
+    assert err["details"]["field"] == "image"
+    assert (err["details"]["width"], err["details"]["height"]) == (w, h)

@@ -162,3 +162,21 @@ def test_guided_refinement_sharpens_the_fast_pose(small_map):
     im = read_scene(scene).split("query")[0]
     res = localize_image(legacy, load_image(im.path), im.camera)
     assert res.success and res.refinement is None and "refine" not in res.timings_ms
+
+
+@pytest.mark.parametrize("w,h", [(1024, 1), (1, 1024), (2050, 2)])
+def test_scale_query_refuses_a_side_downscaled_to_zero(w, h):
+    """Issue 12: an image >= 1024 x as long as wide (over 512 px) gave a 0-px side and
+    cv2.resize raised; it is now an input error that names the aspect ratio."""
+    from core.localize import scale_query
+
+    img = np.zeros((h, w, 3), np.uint8)
+    with pytest.raises(InvalidInputError, match="aspect ratio") as e:
+        scale_query(img, Camera(500.0, 500.0, 0.0, 0.0, w, h), 512)
+    assert e.value.details["width"] == w and e.value.details["height"] == h
+    # the same shape below max_side, or with no downscaling, is left alone
+    out, cam = scale_query(img, Camera(500.0, 500.0, 0.0, 0.0, w, h), 0)
+    assert out is img and (cam.width, cam.height) == (w, h)
+    img2 = np.zeros((2, 512, 3), np.uint8)
+    out, cam = scale_query(img2, Camera(500.0, 500.0, 0.0, 0.0, 512, 2), 256)
+    assert out.shape[:2] == (1, 256) and (cam.width, cam.height) == (256, 1)
