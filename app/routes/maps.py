@@ -71,8 +71,15 @@ def _scene_under_root(settings: Settings, scene_path: str) -> Path:
     if settings.scene_root is None:
         raise ForbiddenError("scene_path is disabled on this server (SCANLOC_SCENE_ROOT is "
                              "not set): upload an archive instead", code="scene_path_disabled")
+    if "\x00" in scene_path:  # Path.resolve and every OS call refuse it (ValueError)
+        raise InvalidInputError("scene_path must not contain a NUL byte", field="scene_path")
     root = settings.scene_root.resolve()
-    p = (root / scene_path).resolve()
+    try:
+        p = (root / scene_path).resolve()
+    except (OSError, ValueError, RuntimeError) as e:  # a symlink loop, a name too long...
+        # (not the exception's text in the response: it names absolute server paths)
+        raise InvalidInputError(f"scene_path {scene_path!r} cannot be resolved "
+                                f"({type(e).__name__})", field="scene_path") from e
     if not p.is_relative_to(root):
         raise InvalidInputError("scene_path must lie under the server's scene root",
                                 field="scene_path")

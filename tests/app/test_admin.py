@@ -236,3 +236,17 @@ def test_corrupt_job_database_is_moved_aside(tmp_path: Path) -> None:
     assert store.counts() == {}
     store.close()
     assert list(tmp_path.glob(".jobs.sqlite3.corrupt-*"))
+
+
+async def test_scene_path_with_a_nul_byte_is_400(models: Path, tmp_path: Path) -> None:
+    """Issue 12: Path.resolve raised ValueError (embedded null byte): a 500."""
+    root = tmp_path / "scenes"
+    (root / "ok").mkdir(parents=True)
+    async with serve(models, scene_root=root) as (_, c):
+        for kw in ({"json": {"map_id": "x", "scene_path": "ok\x00/../ok"}},
+                   {"json": {"map_id": "x", "scene_path": "\x00"}},
+                   {"data": {"map_id": "x", "scene_path": "o\x00k"}}):
+            r = await c.post("/maps", headers=ADMIN, **kw)  # type: ignore[arg-type]
+            err = assert_error(r, 400, "invalid_input")
+            assert err["details"]["field"] == "scene_path" and "NUL" in err["message"]
+    assert not (models / "x").exists()
