@@ -38,7 +38,7 @@ class Settings(BaseSettings):
     @field_validator("default_map")
     @classmethod
     def _map_id(cls, v: str) -> str:
-        if not MAP_ID_RE.match(v):
+        if not MAP_ID_RE.fullmatch(v):
             raise ValueError("default_map must be a map id ([a-z0-9][a-z0-9_-]{0,63})")
         return v
 

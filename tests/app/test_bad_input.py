@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from core.io.scenes import load_image
-from tests.app.conftest import Demo, assert_error, image_file, serve
+from tests.app.conftest import ADMIN, Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio
 
@@ -229,3 +229,18 @@ async def test_extreme_aspect_ratio_is_400_not_500(models: Path, w: int, h: int)
     assert "aspect ratio" in err["message"] and "rounds to 0" in err["message"]
     assert err["details"]["field"] == "image"
     assert (err["details"]["width"], err["details"]["height"]) == (w, h)
+
+
+async def test_map_id_with_a_trailing_newline_is_400(models: Path, demo: Demo) -> None:
+    """Issue 12: `re.match(...$)` let "demo\\n" through the map id check: 404, not 400."""
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        for bad in ("demo\n", "demo\r\n", "nl\n"):
+            r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id=bad))
+            err = assert_error(r, 400, "invalid_input")
+            assert err["details"]["field"] == "map_id"
+        assert_error(await c.get("/maps/demo%0A", headers=ADMIN), 400, "invalid_input")
+        assert_error(await c.delete("/maps/demo%0A", headers=ADMIN), 400, "invalid_input")
+        r = await c.post("/maps", headers=ADMIN, json={"map_id": "nl\n", "scene_path": "x"})
+        assert_error(r, 400, "invalid_input")
+    assert sorted(p.name for p in models.iterdir() if "nl" in p.name) == []

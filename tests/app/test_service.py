@@ -35,7 +35,8 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
     key = Settings().api_key
     assert key is not None and key.get_secret_value() == "s3cr3t-value"
     assert "s3cr3t" not in repr(Settings())
-    for name, bad in (("DEFAULT_MAP", "../x"), ("MAX_CONCURRENCY", "0"), ("LOG_LEVEL", "loud")):
+    for name, bad in (("DEFAULT_MAP", "../x"), ("DEFAULT_MAP", "demo\n"),  # issue 12: fullmatch
+                      ("MAX_CONCURRENCY", "0"), ("LOG_LEVEL", "loud")):
         monkeypatch.setenv(f"SCANLOC_{name}", bad)
         with pytest.raises(ValidationError):
             Settings()

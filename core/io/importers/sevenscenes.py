@@ -52,7 +52,7 @@ from core.io.scenes import PointCloud, image_record, write_scene
 Z_MIN, Z_MAX = 0.3, 4.0  # metres kept from the depth maps
 EDGE_MARGIN = 2  # px: drop depth pixels this close to a discontinuity (flying pixels)
 JUMP_REL = 0.04  # a neighbour differing by more than this fraction of z is a discontinuity
-_FRAME_RE = re.compile(r"^frame-(\d{6})\.color\.jpg$")
+_FRAME_RE = re.compile(r"frame-(\d{6})\.color\.jpg")  # .fullmatch: `$` allows a final \n
 _KEY_BITS, _KEY_OFF = 21, 1 << 20
 
 Progress = Callable[[str, float], None]
@@ -101,7 +101,7 @@ def list_frames(src: Path) -> list[int]:
     """Sorted frame numbers that have a colour image in ``src``."""
     if not src.is_dir():
         raise SceneFormatError(f"7-Scenes source directory not found: {src}")
-    frames = sorted(int(m.group(1)) for p in src.iterdir() if (m := _FRAME_RE.match(p.name)))
+    frames = sorted(int(m.group(1)) for p in src.iterdir() if (m := _FRAME_RE.fullmatch(p.name)))
     if not frames:
         raise SceneFormatError(f"no frame-XXXXXX.color.jpg frames in {src}")
     return frames

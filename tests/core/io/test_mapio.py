@@ -66,3 +66,10 @@ def test_map_id_validation(bad):
     with pytest.raises(InvalidInputError):
         check_map_id(bad)
     assert check_map_id("kitchen-2_v3") == "kitchen-2_v3"
+
+
+@pytest.mark.parametrize("bad", ["demo\n", "nl\n", "a\nb", "demo\r", "\ndemo"])
+def test_map_id_with_a_newline_is_refused(bad):
+    """Issue 12: re.match with `$` accepted a trailing newline ("demo\\n")."""
+    with pytest.raises(InvalidInputError):
+        check_map_id(bad)

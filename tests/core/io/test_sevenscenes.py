@@ -148,3 +148,14 @@ def test_cloud_reprojects_into_train_image(small_scene: tuple[Path, ImportReport
     shifted = _visible_colour_corr(dst, 12.0)
     assert good > 0.9, good
     assert good > shifted + 0.05, (good, shifted)
+
+
+def test_frame_names_must_match_whole(tmp_path: Path) -> None:
+    """Issue 12: the frame name pattern ended in `$`, so "frame-000000.color.jpg\\n" counted."""
+    from core.io.importers.sevenscenes import list_frames
+
+    src = tmp_path / "seq"
+    src.mkdir()
+    (src / "frame-000000.color.jpg\n").write_bytes(b"")
+    (src / "frame-000003.color.jpg").write_bytes(b"")
+    assert list_frames(src) == [3]
