@@ -24,7 +24,8 @@ import numpy as np
 from core.errors import SceneFormatError
 from core.features.features2d import extract_2d
 from core.features.features3d import extract_3d
-from core.features.lift import LiftedFeatures, lift_keypoints, quantize
+from core.features.lift import LiftedFeatures, correct_view_pose, lift_keypoints, quantize
+from core.geometry import Pose
 from core.io.mapio import check_map_id, json_default, save_map
 from core.io.scenes import load_image, read_scene
 from core.matching.candidates import CandidateIndex
@@ -138,20 +139,29 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
         lifted = _cached(l_path, l_key) if lift_on else None
         if got is None or (lift_on and lifted is None):
             f2d = extract_2d(load_image(im.path), cfg["features2d"])
+            pr = None
             if got is None:
                 pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz,
                                      f2d.keypoints, cfg["trainingset"])
                 got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
                 _store(p_path, p_key, got)
             if lift_on and lifted is None:
-                idx, xyz = lift_keypoints(im.camera, im.cam_from_world, cloud_xyz,
-                                          f2d.keypoints, cfg["lift"])
-                lifted = {"xyz": xyz, "descriptors": quantize(f2d.descriptors[idx])}
+                pose = im.cam_from_world
+                if cfg["lift"]["correct_poses"]:
+                    pr = pr or pairs_for_image(im.camera, pose, cloud_xyz, kp_xyz,
+                                               f2d.keypoints, cfg["trainingset"])
+                    pose = correct_view_pose(im.camera, pose, f2d.keypoints[pr.kp2d],
+                                             kp_xyz[pr.kp3d], cfg["lift"])
+                idx, xyz = lift_keypoints(im.camera, pose, cloud_xyz, f2d.keypoints,
+                                          cfg["lift"])
+                lifted = {"xyz": xyz, "descriptors": quantize(f2d.descriptors[idx]),
+                          "R": pose.R, "t": pose.t}
                 _store(l_path, l_key, lifted)
         return got, lifted
 
     descs, kp3s, imgs = [], [], []
     views: list[tuple[np.ndarray, np.ndarray]] = []
+    view_poses: list[Pose] = []  # the poses the views were lifted with
     # SIFT and the z-buffer release the GIL for most of their time: two threads suffice
     with ThreadPoolExecutor(max_workers=2) as pool:
         for i, (got, lifted) in enumerate(pool.map(image_outputs, range(len(train)))):
@@ -161,8 +171,8 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
             imgs.append(np.full(len(got["kp3d"]), i, np.int64))
             if lifted is not None:
                 views.append((lifted["xyz"], lifted["descriptors"]))
-    lifted_db = (LiftedFeatures.from_views(views, [im.cam_from_world for im in train])
-                 if lift_on else None)
+                view_poses.append(Pose(lifted["R"], lifted["t"]))
+    lifted_db = LiftedFeatures.from_views(views, view_poses) if lift_on else None
     pos_desc2d = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
     pos_kp3d = np.concatenate(kp3s).astype(np.int64)
     pos_image = np.concatenate(imgs)

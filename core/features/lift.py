@@ -10,6 +10,13 @@ straddles a depth edge (the block median lies more than ``edge_rel`` behind the 
 lifted. Lifting keeps the keypoint's exact sub-pixel ray, so the 3D point is as precise as the
 training pose and the cloud: no alpha-pixel pairing slack as in the training set.
 
+With ``correct_poses`` a view's written pose is first re-estimated from its own training
+pairs (its SIFT keypoints <-> the 3D keypoints paired with them, which come from the cloud and
+not from the pose): PoseLib's robust refinement from the written pose (Cauchy loss), kept when
+it moves the camera at most ``max_correction_m`` / ``max_correction_deg`` and leaves at least
+30 pairs within 5 px. Real training poses are never exact, and a lifted point inherits its
+view's pose error (0.3 deg at 2 m is 1 cm).
+
 Stored per map (``lifted.npz``): ``xyz`` (L, 3) float64 metres, ``descriptors`` (L, 128)
 uint8 (the unit-norm SIFT descriptor times 512, clipped), ``image`` (L,) int32 training view
 index, and per view ``view_center`` (T, 3) metres and ``view_axis`` (T, 3) unit optical axis
@@ -35,6 +42,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "front_rel": 0.03,     # depths within 3 % of the nearest one form the front surface
     "edge_rel": 0.09,      # block median this far (relative) behind the front: depth edge, skip
     "min_support": 3,      # front-surface pixels needed in the block
+    "correct_poses": False,  # re-estimate each view's pose from its training pairs first
+    "max_correction_m": 0.05,    # ... a larger correction is refused (written pose kept)
+    "max_correction_deg": 2.0,
 }
 
 DESC_SCALE = 512.0  # unit-norm SIFT components are <= ~0.5: x 512 fits uint8 with little clipping
@@ -59,9 +69,46 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v < 1:
             raise InvalidInputError(f"lift.{key} must be in (0, 1), got {v!r}")
+    if not isinstance(cfg["correct_poses"], bool):
+        raise InvalidInputError("lift.correct_poses must be true or false")
+    for key in ("max_correction_m", "max_correction_deg"):
+        c = cfg[key]
+        if isinstance(c, bool) or not isinstance(c, int | float) or not c >= 0:
+            raise InvalidInputError(f"lift.{key} must be a number >= 0, got {c!r}")
     v = cfg["min_support"]
     if isinstance(v, bool) or not isinstance(v, int) or v < 1:
         raise InvalidInputError(f"lift.min_support must be an integer >= 1, got {v!r}")
+
+
+def correct_view_pose(camera: Camera, pose: Pose, points2d: np.ndarray, points3d: np.ndarray,
+                      config: Mapping[str, Any] | None = None) -> Pose:
+    """``pose`` re-estimated from a view's pairs ``points2d`` (N, 2) px <-> ``points3d`` (N, 3)
+    m (module docstring); the written ``pose`` when the correction is refused."""
+    import poselib
+
+    from core.geometry import project
+    from core.metrics import pose_errors
+
+    cfg = merge_config(DEFAULT_CONFIG, config, "lift")
+    if len(points2d) < 30:
+        return pose
+    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
+           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+    start = poselib.CameraPose()
+    start.R, start.t = pose.R, pose.t
+    out, _ = poselib.refine_absolute_pose(np.asarray(points2d, np.float64),
+                                          np.asarray(points3d, np.float64), start, cam,
+                                          {"loss_type": "CAUCHY", "loss_scale": 2.0,
+                                           "max_iterations": 100})
+    new = Pose(np.asarray(out.R, np.float64), np.asarray(out.t, np.float64))
+    if not (np.all(np.isfinite(new.R)) and np.all(np.isfinite(new.t))):
+        return pose
+    dp, dr = pose_errors(pose, new)
+    uv, z = project(camera.K, new, points3d)
+    n_in = int(np.sum((z > 0) & (np.linalg.norm(uv - points2d, axis=1) < 5.0)))
+    if dp > float(cfg["max_correction_m"]) or dr > float(cfg["max_correction_deg"]) or n_in < 30:
+        return pose
+    return new
 
 
 def lift_keypoints(camera: Camera, pose: Pose, cloud_xyz: np.ndarray, keypoints: np.ndarray,
@@ -114,6 +161,13 @@ class LiftedFeatures:
 
     def __len__(self) -> int:
         return int(len(self.xyz))
+
+    @cached_property
+    def inverse_norms(self) -> np.ndarray:
+        """(L,) float32 1 / L2 norm of the stored uint8 descriptors (dot products are taken
+        with the uint8 values and scaled by these)."""
+        d = self.descriptors.astype(np.float32)
+        return (1.0 / np.maximum(np.sqrt(np.einsum("ld,ld->l", d, d)), 1e-12)).astype(np.float32)
 
     @cached_property
     def offsets(self) -> np.ndarray:

@@ -217,6 +217,7 @@ def load_map(map_dir: str | os.PathLike[str]) -> Map:
     lifted = None
     if "lifted.npz" in files:
         lifted = LiftedFeatures.from_arrays(_load_npz(map_dir, "lifted.npz", files["lifted.npz"]))
+        _ = lifted.inverse_norms, lifted.offsets  # at load, not on the first query
     m = Map(str(doc.get("map_id", map_dir.name)), str(doc["version"]), doc,
             xyz.astype(np.float64), desc.astype(np.float32), matcher, candidates, lifted)
     try:

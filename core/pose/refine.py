@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.features.lift import LiftedFeatures, dequantize
+from core.features.lift import LiftedFeatures
 from core.geometry import Camera, Pose, project
 
 DEFAULT_CONFIG: dict[str, Any] = {
@@ -125,18 +125,20 @@ def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, c
         return empty
     k = min(int(cfg["neighbours"]), len(sel))
     dpx, j = cKDTree(uv).query(keypoints, k=k, distance_upper_bound=rad)
+    dpx, j = np.atleast_2d(dpx), np.atleast_2d(j)
     valid = np.isfinite(dpx)  # (N, k); j == len(sel) where missing
-    jj = np.where(valid, j, 0)
-    cand = sel[jj]  # (N, k) lifted indices
+    cand = sel[np.where(valid, j, 0)]  # (N, k) lifted indices
     dq = np.asarray(descriptors, np.float32)
-    dl = dequantize(lifted.descriptors[cand.ravel()]).reshape(len(dq), k, -1)
-    d2 = np.maximum(2.0 - 2.0 * np.einsum("nd,nkd->nk", dq, dl), 0.0)
-    d2 = np.where(valid, d2, np.inf)
+    n_idx, k_idx = np.nonzero(valid)  # only the pairs within the radius
+    li_v = cand[n_idx, k_idx]
+    dots = np.einsum("md,md->m", dq[n_idx], lifted.descriptors[li_v].astype(np.float32))
+    d2 = np.full(valid.shape, np.inf, np.float32)
+    d2[n_idx, k_idx] = np.maximum(2.0 - 2.0 * dots * lifted.inverse_norms[li_v], 0.0)
     best = np.argmin(d2, axis=1)
     rows = np.arange(len(dq))
     b2 = d2[rows, best]
-    xb = lifted.xyz[cand[rows, best]]
-    far = np.linalg.norm(lifted.xyz[cand] - xb[:, None, :], axis=2) > float(cfg["distinct_m"])
+    diff = lifted.xyz[cand] - lifted.xyz[cand[rows, best]][:, None, :]
+    far = np.einsum("nkc,nkc->nk", diff, diff) > float(cfg["distinct_m"]) ** 2
     s2 = np.where(far & valid, d2, np.inf).min(axis=1)
     ratio2 = float(cfg["ratio"]) ** 2
     ok = np.isfinite(b2) & (b2 <= float(cfg["max_descriptor_distance"]) ** 2)

@@ -71,3 +71,25 @@ def test_bad_lift_config_is_rejected():
     with pytest.raises(InvalidInputError, match="window_px"):
         lift_keypoints(CAM, Pose(np.eye(3), np.zeros(3)), np.zeros((1, 3)), np.zeros((1, 2)),
                        {"window_px": 4})
+
+
+def test_view_pose_is_corrected_from_its_pairs():
+    from core.features.lift import correct_view_pose
+    from core.geometry import project
+    from core.metrics import pose_errors
+    from core.realistic import perturb_pose
+
+    rng = np.random.default_rng(1)
+    truth = Pose(np.eye(3), np.zeros(3))
+    X = np.column_stack([rng.uniform(-1, 1, 300), rng.uniform(-0.8, 0.8, 300),
+                         rng.uniform(2, 4, 300)])
+    exact, _ = project(CAM.K, truth, X)
+    written = perturb_pose(truth, rng, 0.3, 0.005)
+    assert pose_errors(truth, correct_view_pose(CAM, written, exact, X))[0] < 1e-6
+    uv = exact + rng.normal(0, 1.0, exact.shape)  # pairs carry pixels of slack
+    fixed = correct_view_pose(CAM, written, uv, X)
+    assert pose_errors(truth, fixed)[0] < pose_errors(truth, written)[0]
+    assert pose_errors(truth, fixed)[1] < 0.35 * pose_errors(truth, written)[1]
+    far = perturb_pose(truth, rng, 5.0, 0.2)  # beyond max_correction: refused
+    assert correct_view_pose(CAM, far, uv, X) is far
+    assert correct_view_pose(CAM, written, uv[:10], X[:10]) is written  # too few pairs
