@@ -8,9 +8,11 @@ listed in ``failed``) so the service still starts with the others.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
+import re
 import shutil
 import threading
 import uuid
@@ -23,6 +25,8 @@ from core.io.mapio import Map, check_map_id, load_map
 log = logging.getLogger(__name__)
 
 Loader = Callable[[Path], Map]
+# an absolute path in an error message: '/' not preceded by a name character, then components
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~-])/(?:[^\s'\"/:,()]+/)*([^\s'\"/:,()]+)")
 
 
 class MapRegistry:
@@ -46,12 +50,22 @@ class MapRegistry:
                 m = self.load(d.name)
             except Exception as e:  # noqa: BLE001 - one bad map must not stop the service
                 reason = getattr(e, "message", None) or f"{type(e).__name__}: {e}"
-                with self._lock:
-                    self._failed[d.name] = reason
+                with self._lock:  # GET /maps shows it: no server paths there, only in the log
+                    self._failed[d.name] = self._public_reason(reason, d)
                 log.error("skipping map %r in %s: %s", d.name, d, reason)
                 continue
             log.info("loaded map %r version %s (%d 3D keypoints)", m.map_id, m.version,
                      m.n_keypoints)
+
+    def _public_reason(self, reason: str, map_dir: Path) -> str:
+        """``reason`` with the map directory's path replaced by its name (the map id) and any
+        other absolute path by its last component: server paths are for the log only."""
+        paths = {str(map_dir)}
+        with contextlib.suppress(OSError, RuntimeError):
+            paths.add(str(map_dir.resolve()))
+        for path in sorted(paths, key=len, reverse=True):  # the longer one first
+            reason = reason.replace(path, map_dir.name)
+        return _ABSOLUTE_PATH.sub(lambda m: m.group(1), reason)
 
     def load(self, map_id: str) -> Map:
         """Load models_dir/<map_id> from disk and swap it in; returns the new map."""

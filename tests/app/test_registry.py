@@ -71,3 +71,29 @@ def test_map_dir_name_wins_over_map_json_id(models: Path) -> None:
     reg = MapRegistry(models)
     reg.load_all()
     assert reg.get("copy").map_id == "copy" and reg.get("demo").map_id == "demo"
+
+
+async def test_failed_reasons_name_no_server_paths(models: Path,
+                                                   caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 12: GET /maps failed[].reason showed absolute server paths; they stay in the log."""
+    (models / "not-a-map").mkdir()  # "no map at <dir> (map.json missing)"
+    shutil.copytree(models / "demo", models / "bad-json")
+    (models / "bad-json" / "map.json").write_text("{not json")
+    shutil.copytree(models / "demo", models / "no-npz")
+    (models / "no-npz" / "matcher.npz").unlink()  # the OSError's text holds the file's path
+    with caplog.at_level(logging.INFO, logger="app"):
+        async with serve(models) as (_, c):
+            listing = (await c.get("/maps", headers=ADMIN)).json()
+    failed = {f["id"]: f["reason"] for f in listing["failed"]}
+    assert set(failed) == {"not-a-map", "bad-json", "no-npz"}, failed
+    root = str(models.resolve())
+    for map_id, reason in failed.items():
+        assert root not in reason and str(models) not in reason, reason
+        assert "/tmp" not in reason and map_id in reason, reason
+    assert "map.json missing" in failed["not-a-map"]
+    assert "not valid JSON" in failed["bad-json"]
+    assert "matcher.npz is missing" in failed["no-npz"]
+    lines = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    for map_id in failed:  # the log keeps the full reason, paths included
+        assert any(f"skipping map {map_id!r}" in m and str(models / map_id) in m
+                   for m in lines), (map_id, lines)
