@@ -79,8 +79,11 @@ PRESETS["demo"] = PRESETS["fast"] | {"matcher": {
 
 def build_config(preset: str = "paper", overrides: Mapping[str, Any] | None = None
                  ) -> dict[str, Any]:
-    """Defaults of every stage, then the preset, then ``overrides`` (unknown keys raise)."""
+    """Defaults of every stage, then the preset, then ``overrides`` (unknown keys and
+    unusable values, e.g. localize.min_probability < 0.5, raise)."""
     if preset not in PRESETS:
         raise InvalidInputError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
     cfg = merge_config(STAGE_DEFAULTS, PRESETS[preset], "preset")
-    return merge_config(cfg, overrides, "config")
+    cfg = merge_config(cfg, overrides, "config")
+    localize_config.check_config(cfg["localize"])
+    return cfg

@@ -250,3 +250,18 @@ async def test_scene_path_with_a_nul_byte_is_400(models: Path, tmp_path: Path) -
             err = assert_error(r, 400, "invalid_input")
             assert err["details"]["field"] == "scene_path" and "NUL" in err["message"]
     assert not (models / "x").exists()
+
+
+async def test_min_probability_below_one_half_is_refused(models: Path, demo: Demo,
+                                                         tmp_path: Path) -> None:
+    """Issue 12: localize.min_probability < 0.5 had no effect (the forest's early exit and the
+    matcher cut at 0.5): refused at submit, before any job, with the reason."""
+    root = tmp_path / "scenes"
+    shutil.copytree(demo.scene, root / "ok")
+    async with serve(models, scene_root=root) as (_, c):
+        r = await c.post("/maps", headers=ADMIN, json={
+            "map_id": "x", "scene_path": "ok", "config": {"localize": {"min_probability": 0.3}}})
+        err = assert_error(r, 400, "invalid_input")
+        assert "min_probability" in err["message"] and "0.5" in err["message"]
+        assert err["details"]["field"] == "config.localize.min_probability"
+    assert not (models / "x").exists()
