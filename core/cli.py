@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from core.errors import ScanlocError
+from core.errors import InvalidInputError, ScanlocError
 
 
 def _progress(stage: str, frac: float) -> None:
@@ -57,10 +57,25 @@ def cmd_demo_scene(a: argparse.Namespace) -> int:
     return 0
 
 
+def _config_overrides(text: str | None) -> dict[str, Any] | None:
+    """--config: a JSON object of config overrides (empty or absent: none)."""
+    if not text:
+        return None
+    try:
+        overrides = json.loads(text)
+    except ValueError as e:
+        raise InvalidInputError(f"--config is not valid JSON: {e}") from e
+    if not isinstance(overrides, dict):
+        raise InvalidInputError(
+            f"--config must be a JSON object of overrides, got {type(overrides).__name__}, "
+            "e.g. '{\"pose\": {\"threshold_px\": 6}}'")
+    return overrides
+
+
 def cmd_build_map(a: argparse.Namespace) -> int:
+    overrides = _config_overrides(a.config)  # before the heavy import: errors come at once
     from core.mapbuild import build_map
 
-    overrides = json.loads(a.config) if a.config else None
     rep = build_map(a.scene, a.out, preset=a.preset, overrides=overrides, work_dir=a.work_dir,
                     progress=_progress)
     print(json.dumps(rep.__dict__, default=str))
@@ -99,6 +114,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
+    from core.presets import PRESETS
+
     p = argparse.ArgumentParser(prog="scanloc", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("import-7scenes", help="fuse 7-Scenes RGB-D frames into a scene dir")
@@ -123,7 +140,8 @@ def parser() -> argparse.ArgumentParser:
     s = sub.add_parser("build-map", help="build a map from a scene's train split")
     s.add_argument("scene")
     s.add_argument("--out", required=True, help="map directory (its name is the map id)")
-    s.add_argument("--preset", default="paper", help="paper | fast")
+    s.add_argument("--preset", default="fast", choices=sorted(PRESETS),
+                   help="config preset (default: fast, as the service's POST /maps)")
     s.add_argument("--config", help="JSON overrides, e.g. '{\"pose\": {\"threshold_px\": 6}}'")
     s.add_argument("--work-dir", help="stage outputs (default: .NAME.work beside the map); "
                    "maps built from one scene can share it")
