@@ -37,7 +37,11 @@ from core.matching.candidates import CandidateIndex
 from core.matching.matcher import DescriptorMatcher
 
 FORMAT = "scanloc-map"
-FORMAT_VERSION = 1
+# 2: the map may hold lifted.npz (guided refinement), candidates.npz keeps its vectors only
+#    inside the serialized index (no cand_desc array).
+# 1: neither; version-1 maps load (without refinement; candidates with cand_desc too).
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 MAP_ID_RE = re.compile(r"\A[a-z0-9][a-z0-9_-]{0,63}\Z")  # \Z: `$` also matches before a final \n
 
 
@@ -168,10 +172,10 @@ def read_meta(map_dir: Path) -> dict[str, Any]:
         raise MapFormatError(f"map.json of {map_dir} is not valid JSON: {e}") from e
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise MapFormatError(f"{map_dir} is not a scanloc map")
-    if doc.get("format_version") != FORMAT_VERSION:
+    if doc.get("format_version") not in READABLE_VERSIONS:
         raise MapFormatError(
-            f"map {map_dir} has format version {doc.get('format_version')}, "
-            f"this scanloc reads version {FORMAT_VERSION}; rebuild the map")
+            f"map {map_dir} has format version {doc.get('format_version')}, this scanloc "
+            f"reads versions {', '.join(map(str, READABLE_VERSIONS))}; rebuild the map")
     return doc
 
 

@@ -54,6 +54,17 @@ def test_wrong_version_and_missing(tmp_path, matcher):
         load_map(tmp_path / "nope")
 
 
+def test_version_1_maps_still_load(tmp_path, matcher):
+    """Maps written before lifted.npz (format 1) load, without the guided refinement."""
+    _save(tmp_path / "m1", matcher)
+    doc = json.loads((tmp_path / "m1" / "map.json").read_text())
+    assert doc["format_version"] == 2
+    doc["format_version"] = 1
+    (tmp_path / "m1" / "map.json").write_text(json.dumps(doc))
+    m = load_map(tmp_path / "m1")
+    assert m.lifted is None
+
+
 def test_replace_is_atomic_and_leaves_no_staging(tmp_path, matcher):
     _save(tmp_path / "m1", matcher, "first")
     _save(tmp_path / "m1", matcher, "second")
