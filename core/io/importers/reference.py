@@ -34,7 +34,7 @@ from core.io.scenes import atomic_write_text, read_cloud
 
 NAME = "map_icp"
 ICP_DISTANCES_M = (0.05, 0.02)  # coarse then fine correspondence distance
-MIN_FITNESS = 0.8  # fraction of the frame's points with a correspondence, at least
+MIN_FITNESS = 0.5  # fraction of the frame's points with a correspondence, at least
 MAX_CORRECTION_M = 0.10  # a larger move is an ICP failure (sliding, poor overlap), not drift
 
 
