@@ -2,7 +2,7 @@
 the same scene directory, in one run.
 
     .venv/bin/python bench/bench_peer.py MAP_DIR --scene SCENE [--every 1] [--seeds 3] \
-        [--peer ../shared/tools/peer_sift_lift.py] [--no-peer] \
+        [--peer ../shared/tools/peer_sift_lift.py] [--no-peer] [--peer-cache DIR] \
         --out bench/results/peer.json
 
 scanloc variants (query-time overrides of the map's config): ``refine`` (the map's preset,
@@ -24,6 +24,7 @@ Prints a table per reference (median position / rotation, P25 / P75 / P90 positi
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import platform
@@ -58,15 +59,31 @@ def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
     return out
 
 
-def run_peer(peer: Path, scene: str, every: int, reference: str = "dataset") -> list[dict]:
-    """The peer's per-query records on ``scene``, scored against ``reference``."""
+def run_peer(peer: Path, scene: str, every: int, reference: str = "dataset",
+             cache: Path | None = None) -> list[dict]:
+    """The peer's per-query records on ``scene``, scored against ``reference``. The peer is
+    deterministic: with ``cache`` its records are kept under a key of the peer script, the
+    scene's cameras.json and cloud.ply (size, mtime), ``every`` and ``reference``."""
+    key = None
+    if cache is not None:
+        h = hashlib.sha256(Path(peer).read_bytes())
+        h.update((Path(scene) / "cameras.json").read_bytes())
+        st = (Path(scene) / "cloud.ply").stat()
+        h.update(f"{st.st_size}:{st.st_mtime_ns}:{every}:{reference}".encode())
+        key = cache / f"peer-{h.hexdigest()[:16]}.json"
+        if key.is_file():
+            return json.loads(key.read_text())
     with tempfile.TemporaryDirectory() as tmp:
         if reference != "dataset":
             scene = str(_reference_scene(Path(scene), Path(tmp) / "scene", reference))
         out = Path(tmp) / "peer.json"
         cmd = [sys.executable, str(peer), scene, "--json", str(out), "--query-step", str(every)]
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-        return json.loads(out.read_text())["queries"]
+        queries = json.loads(out.read_text())["queries"]
+    if key is not None:
+        key.parent.mkdir(parents=True, exist_ok=True)
+        key.write_text(json.dumps(queries))
+    return queries
 
 
 def _reference_scene(src: Path, dst: Path, reference: str) -> Path:
@@ -111,6 +128,8 @@ def main() -> int:
     ap.add_argument("--peer", default=str(Path(__file__).resolve().parents[2] / "shared" /
                                           "tools" / "peer_sift_lift.py"))
     ap.add_argument("--no-peer", action="store_true")
+    ap.add_argument("--peer-cache", default=None,
+                    help="keep the (deterministic) peer's records here, keyed by its inputs")
     ap.add_argument("--out", default="bench/results/peer.json")
     a = ap.parse_args()
     if a.seeds < 1 or a.every < 1:
@@ -163,7 +182,8 @@ def main() -> int:
         entry = {"summary": {}, "queries": {}}
         files = [im.file for im in images]
         for ref in refs:
-            by_file = {q["file"]: q for q in run_peer(Path(a.peer), a.scene, a.every, ref)}
+            by_file = {q["file"]: q for q in run_peer(Path(a.peer), a.scene, a.every, ref,
+                                                      Path(a.peer_cache) if a.peer_cache else None)}
             pos = np.array([by_file[f]["pos_m"] if by_file[f]["ok"] else math.inf
                             for f in files])
             rot = np.array([by_file[f]["rot_deg"] if by_file[f]["ok"] else math.inf

@@ -20,6 +20,7 @@ The refined pose is kept only when it is at least as well supported as the coars
 scored on the same matches by the MSAC cost (truncated squared reprojection error, lower is
 better): ``sum min(e^2 / T^2, 1)`` over the learned matches (T = their pose threshold) plus
 the same over the guided matches (T = ``threshold_px``); a match behind the camera costs 1.
+``learned_threshold_px`` > 0 sets the learned matches' T instead (input image px).
 So a refinement never returns a worse-supported pose than its input. (A count of inliers
 would not do: around a good coarse pose nearly every guided match is already an inlier.)
 
@@ -56,6 +57,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "max_iterations": 1000,  # LO-RANSAC samples at most
     "rounds": 1,             # guided matching + solve repeated around the new pose
     "min_inliers": 20,       # fewer guided inliers: keep the coarse pose
+    "learned_threshold_px": 0.0,  # T of the learned matches in the support (0 = pose threshold)
     "seed": 0,
 }
 
@@ -79,11 +81,11 @@ class Refinement:
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     pos = ("radius_px", "threshold_px", "distinct_m", "max_descriptor_distance",
-           "angle_weight_m", "max_view_angle_deg")
+           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px")
     for key in pos:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or v < 0 or (v == 0 and key != "angle_weight_m"):
+                or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_threshold_px")):
             raise InvalidInputError(f"refine.{key} must be a positive number, got {v!r}")
     r = cfg["ratio"]
     if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r <= 1:
@@ -200,6 +202,8 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
     check_config(cfg)
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     l2, l3, lthr = learned if learned is not None else (np.zeros((0, 2)), np.zeros((0, 3)), 1.0)
+    if float(cfg["learned_threshold_px"]) > 0:
+        lthr = float(cfg["learned_threshold_px"])
     thr = float(cfg["threshold_px"])
     pose = coarse
     uv = X = np.zeros((0, 2))
