@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from core.errors import ScanlocError
 
@@ -136,6 +137,23 @@ def validation_error_response(exc: RequestValidationError) -> JSONResponse:
     return error_response(422, "validation_error", message, {"fields": fields, "errors": errors})
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "CONNECT")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app serves at the request's path. Starlette's 405
+    names only the first route whose path matches (``OPTIONS /maps`` said ``Allow: POST``
+    while GET /maps exists too; issue 12). Each method is tried on the app's routes (the
+    routers FastAPI nests are matched as they are when serving). OPTIONS is not served (no
+    CORS): it gets this 405 too."""
+    allowed = []
+    for method in _METHODS:
+        scope = dict(request.scope) | {"method": method}
+        if any(r.matches(scope)[0] == Match.FULL for r in request.app.router.routes):
+            allowed.append(method)
+    return allowed
+
+
 def install_error_handlers(app: FastAPI) -> None:
     async def on_scanloc(_: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, ScanlocError)
@@ -145,11 +163,15 @@ def install_error_handlers(app: FastAPI) -> None:
         assert isinstance(exc, RequestValidationError)
         return validation_error_response(exc)
 
-    async def on_http(_: Request, exc: Exception) -> JSONResponse:
+    async def on_http(request: Request, exc: Exception) -> JSONResponse:
         assert isinstance(exc, StarletteHTTPException)
         code = _HTTP_CODES.get(exc.status_code, "http_error")
         message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
         headers = dict(exc.headers) if exc.headers else None
+        if exc.status_code == 405:
+            methods = allowed_methods(request)
+            headers = (headers or {}) | {"Allow": ", ".join(methods)}
+            message = f"{request.method} is not allowed here; allowed: {', '.join(methods)}"
         return error_response(exc.status_code, code, message, headers=headers)
 
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:

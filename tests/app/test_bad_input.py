@@ -244,3 +244,23 @@ async def test_map_id_with_a_trailing_newline_is_400(models: Path, demo: Demo) -
         r = await c.post("/maps", headers=ADMIN, json={"map_id": "nl\n", "scene_path": "x"})
         assert_error(r, 400, "invalid_input")
     assert sorted(p.name for p in models.iterdir() if "nl" in p.name) == []
+
+
+async def test_405_names_every_method_of_the_path(models: Path) -> None:
+    """Issue 12: `OPTIONS /maps` answered `Allow: POST` (Starlette names the first route
+    whose path matches), while GET /maps exists too."""
+    async with serve(models) as (app, c):
+        doc = app.openapi()
+        r = await c.options("/maps", headers=ADMIN)
+        assert_error(r, 405, "method_not_allowed")
+        assert r.headers["allow"] == "GET, POST"
+        for path, item in doc["paths"].items():
+            url = path.replace("{map_id}", "demo").replace("{job_id}", "0" * 32)
+            declared = {m.upper() for m in item if m in ("get", "post", "delete", "put", "patch")}
+            for method in ("OPTIONS", "PUT", "PATCH", "TRACE"):
+                if method in declared:
+                    continue
+                r = await c.request(method, url, headers=ADMIN)
+                assert_error(r, 405, "method_not_allowed")
+                allowed = {m.strip() for m in r.headers["allow"].split(",")}
+                assert allowed - {"HEAD"} == declared, (method, path, r.headers["allow"])
