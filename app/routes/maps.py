@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 import uuid
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -108,14 +109,41 @@ def _unpack(upload: UploadFile, dest: Path, settings: Settings) -> Path:
         raise
 
 
+def _json_type(v: object) -> str:
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, int | float):
+        return "a number"
+    return "a string" if isinstance(v, str) else "an array"
+
+
+def _check_sections(config: Mapping[str, Any], defaults: Mapping[str, Any],
+                    where: str = "config") -> None:
+    """400 for a non-object where the defaults hold a section of options (merge_config would
+    replace the whole section with it: the job, or localize's config check, would fail on it
+    later; issue 12: ``{"localize": 5}`` was a 500). Unknown keys are build_config's."""
+    for key, value in config.items():
+        section = defaults.get(key)
+        if isinstance(section, Mapping):
+            if not isinstance(value, Mapping):
+                raise InvalidInputError(
+                    f"{where}.{key} must be a JSON object of options (known: "
+                    f"{sorted(section)}), got {_json_type(value)}", field=f"{where}.{key}")
+            _check_sections(value, section, f"{where}.{key}")
+
+
 async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | None) -> JobInfo:
     try:
         req = CreateMapRequest.model_validate(raw)
     except ValidationError as e:
         raise _validation_error(e) from e
     map_id = checked_map_id(req.map_id)
-    from core.presets import build_config  # heavy-ish (stage modules): on first use only
+    from core.presets import STAGE_DEFAULTS, build_config  # heavy-ish: on first use only
 
+    if req.config is not None:
+        _check_sections(req.config, STAGE_DEFAULTS)
     build_config(req.preset, req.config)  # unknown preset keys -> 400 now, not a failed job
     if (upload is None) == (req.scene_path is None):
         raise InvalidInputError("give exactly one of an `archive` upload or `scene_path`",

@@ -265,3 +265,25 @@ async def test_min_probability_below_one_half_is_refused(models: Path, demo: Dem
         assert "min_probability" in err["message"] and "0.5" in err["message"]
         assert err["details"]["field"] == "config.localize.min_probability"
     assert not (models / "x").exists()
+
+
+async def test_config_sections_must_be_objects(models: Path) -> None:
+    """Issue 12: `{"localize": 5}` replaced the whole section and localize's config check
+    then failed on it (500); a section that is not an object is now a 400 naming it."""
+    async with serve(models) as (_, c):
+        for config, field in (({"localize": 5}, "config.localize"),
+                              ({"localize": None}, "config.localize"),
+                              ({"pose": "fast"}, "config.pose"),
+                              ({"features3d": {"sift3d": [1]}}, "config.features3d.sift3d")):
+            r = await c.post("/maps", headers=ADMIN,
+                             json={"map_id": "x", "scene_path": "s", "config": config})
+            err = assert_error(r, 400, "invalid_input")
+            assert err["details"]["field"] == field, err
+        # the same in a multipart form
+        r = await c.post("/maps", headers=ADMIN, data={"map_id": "x", "config": '{"lift": 1}'},
+                         files={"archive": ("s.tgz", b"x", "application/gzip")})
+        assert assert_error(r, 400, "invalid_input")["details"]["field"] == "config.lift"
+        # sections that are objects still reach the next checks (scene_path disabled: 403)
+        r = await c.post("/maps", headers=ADMIN, json={
+            "map_id": "x", "scene_path": "s", "config": {"localize": {"two_way": False}}})
+        assert_error(r, 403, "scene_path_disabled")
