@@ -11,6 +11,37 @@ from app.jobs import JobSource, JobState
 Vec3 = list[float]
 Mat = list[list[float]]
 
+# core.io.mapio.MAP_ID_RE (\A...\Z, Python) in JSON Schema's ECMA-262 regex dialect, where `$`
+# never matches before a final newline; the routes enforce it (400 invalid_input, field map_id)
+MAP_ID_PATTERN = "^[a-z0-9][a-z0-9_-]{0,63}$"
+MAP_ID_TEXT = "map id: [a-z0-9][a-z0-9_-]{0,63} (lower-case letters, digits, - and _)"
+# the ids app.jobs.JobStore issues (uuid4().hex); GET /jobs/{job_id} is 404 for any other
+JOB_ID_PATTERN = "^[0-9a-f]{32}$"
+# scene_path: every OS call refuses a NUL byte (400)
+NO_NUL_PATTERN = "^[^\\u0000]*$"
+
+
+def config_schema() -> dict[str, Any]:
+    """JSON Schema of POST /maps ``config``: every stage of core.presets.STAGE_DEFAULTS and its
+    options, nested as there; an unknown key or a non-object where the defaults hold an object
+    is refused (400), and so is localize.min_probability outside [0.5, 1). Option values are
+    otherwise not checked when the job is submitted (a job with unusable ones fails)."""
+    from core.localize_config import MATCHER_CUT
+    from core.presets import STAGE_DEFAULTS
+
+    def section(defaults: dict[str, Any]) -> dict[str, Any]:
+        return {"type": "object", "additionalProperties": False, "properties": {
+            k: section(v) if isinstance(v, dict) else {} for k, v in defaults.items()}}
+
+    schema = section(STAGE_DEFAULTS)
+    schema["properties"]["localize"]["properties"]["min_probability"] = {
+        "type": "number", "minimum": MATCHER_CUT, "exclusiveMaximum": 1.0}
+    return schema
+
+
+def _config_field(schema: dict[str, Any]) -> None:
+    schema["anyOf"] = [config_schema(), {"type": "null"}]
+
 
 class CamFromWorld(BaseModel):
     """x_cam = rotation @ x_world + translation; OpenCV camera axes (x right, y down, z fwd)."""
@@ -104,13 +135,16 @@ class CreateMapRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    map_id: str = Field(description="[a-z0-9][a-z0-9_-]{0,63}; an existing map is replaced")
+    map_id: str = Field(description=MAP_ID_TEXT + "; an existing map is replaced",
+                        json_schema_extra={"pattern": MAP_ID_PATTERN})
     preset: Literal["paper", "fast"] = "fast"
     config: dict[str, Any] | None = Field(
-        None, description="config overrides merged over the preset (unknown keys are refused)")
+        None, description="config overrides merged over the preset (unknown keys are refused)",
+        json_schema_extra=_config_field)
     scene_path: str | None = Field(
         None, description="server-side scene directory under SCANLOC_SCENE_ROOT (relative "
-                          "paths are taken from that root); or upload `archive` instead")
+                          "paths are taken from that root); or upload `archive` instead",
+        json_schema_extra={"pattern": NO_NUL_PATTERN})
 
 
 class Health(BaseModel):

@@ -1,12 +1,33 @@
-"""Helpers shared by the routes: map id checks and the OpenAPI error documentation."""
+"""Helpers shared by the routes: map id checks, the OpenAPI error documentation, and the
+schema fragments that declare what the routes enforce (so the contract is no looser than the
+server: schemathesis' positive/negative data checks, issue 12)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
+
+from fastapi import Path
 
 from app.errors import ErrorBody
+from app.schemas import JOB_ID_PATTERN, MAP_ID_PATTERN, MAP_ID_TEXT
 from core.errors import InvalidInputError
 from core.io.mapio import check_map_id
+
+__all__ = ["JOB_ID_PATTERN", "MAP_ID_PATTERN", "MapIdPath", "checked_map_id", "error_responses",
+           "not_null"]
+
+MapIdPath = Annotated[str, Path(description=MAP_ID_TEXT,
+                                json_schema_extra={"pattern": MAP_ID_PATTERN})]
+
+
+def not_null(schema: dict[str, Any]) -> None:
+    """``json_schema_extra`` of an optional form field: drop the ``null`` alternative (a form
+    part is always a string; an omitted or empty field is the default)."""
+    alternatives = [s for s in schema.pop("anyOf", []) if s.get("type") != "null"]
+    if len(alternatives) == 1:
+        schema.update(alternatives[0])
+    elif alternatives:
+        schema["anyOf"] = alternatives
 
 
 def checked_map_id(map_id: str) -> str:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Path
 
 from app.auth import require_admin
 from app.jobs import Job
-from app.routes.common import error_responses
+from app.routes.common import JOB_ID_PATTERN, error_responses
 from app.schemas import JobInfo, JobProgress
 from app.state import AppState, get_state, iso
 
@@ -25,7 +25,11 @@ def job_info(job: Job) -> JobInfo:
 
 @router.get("/jobs/{job_id}", response_model=JobInfo,
             responses=error_responses(401, 403, 404, 422))
-async def get_job(job_id: str, state: Annotated[AppState, Depends(get_state)]) -> JobInfo:
+async def get_job(
+    job_id: Annotated[str, Path(json_schema_extra={"pattern": JOB_ID_PATTERN},
+                                description="the job's id (32 hex digits), from POST /maps")],
+    state: Annotated[AppState, Depends(get_state)],
+) -> JobInfo:
     """A job's state (queued, running, succeeded, failed), progress, error and timestamps.
     Records survive restarts; a job cut off by a restart is failed ("interrupted by restart")."""
     return job_info(state.jobs.store.get(job_id))

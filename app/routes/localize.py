@@ -12,7 +12,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 from app.conventions import arkit_world_from_camera
 from app.errors import InvalidFieldError, PayloadTooLargeError
 from app.imaging import inspect
-from app.routes.common import checked_map_id, error_responses
+from app.routes.common import MAP_ID_PATTERN, checked_map_id, error_responses, not_null
 from app.schemas import CamFromWorld, LocalizeResponse, Timings
 from app.state import AppState, get_state
 from core.geometry import Camera
@@ -25,7 +25,27 @@ if TYPE_CHECKING:
 router = APIRouter(tags=["localize"])
 
 Focal = Annotated[float, Form(gt=0, allow_inf_nan=False, description="focal length, pixels")]
-Size = Annotated[int | None, Form(gt=0, description="if given, must equal the image's")]
+Size = Annotated[int | None, Form(gt=0, description="if given, must equal the decoded image's",
+                                  json_schema_extra=not_null)]
+# -0.5 <= c <= size - 0.5 (the image's edges; pixel centres at integers), checked after decoding
+Principal = Annotated[float, Form(allow_inf_nan=False, json_schema_extra={"minimum": -0.5},
+                                  description="principal point, pixels: within [-0.5, size - "
+                                              "0.5] of the decoded image (422 otherwise)")]
+# the empty string is the default map, as an omitted field
+_OPTIONAL_MAP_ID = f"^$|{MAP_ID_PATTERN}"
+
+
+def _optional_map_id(schema: dict[str, Any]) -> None:
+    not_null(schema)
+    schema["pattern"] = _OPTIONAL_MAP_ID
+
+
+MapIdForm = Annotated[str | None, Form(
+    description="map to localize in (the default map if omitted or empty); "
+                "[a-z0-9][a-z0-9_-]{0,63}", json_schema_extra=_optional_map_id)]
+# multipart encoding: the image part must be a JPEG or PNG file (415 otherwise)
+_IMAGE_ENCODING = {"requestBody": {"content": {"multipart/form-data": {
+    "encoding": {"image": {"contentType": "image/jpeg, image/png"}}}}}}
 
 _STAGES = ("features2d", "candidates", "matcher", "pose", "refine")
 
@@ -55,16 +75,13 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float]
         arkit_world_from_camera=arkit_world_from_camera(pose).tolist(), **common)
 
 
-@router.post("/localize", response_model=LocalizeResponse,
+@router.post("/localize", response_model=LocalizeResponse, openapi_extra=_IMAGE_ENCODING,
              responses=error_responses(400, 404, 413, 415, 422, 503))
 async def localize(
     state: Annotated[AppState, Depends(get_state)],
     image: Annotated[UploadFile, File(description="the query photo, JPEG or PNG")],
-    fx: Focal, fy: Focal,
-    cx: Annotated[float, Form(allow_inf_nan=False, description="principal point x, pixels")],
-    cy: Annotated[float, Form(allow_inf_nan=False, description="principal point y, pixels")],
-    map_id: Annotated[str | None, Form(description="map to localize in (default map if "
-                                                   "omitted or empty)")] = None,
+    fx: Focal, fy: Focal, cx: Principal, cy: Principal,
+    map_id: MapIdForm = None,
     width: Size = None, height: Size = None,
 ) -> LocalizeResponse:
     """Localize one undistorted photo with pinhole intrinsics (pixel centres at integer

@@ -24,31 +24,52 @@ from app.errors import (
     UnsupportedMediaTypeError,
 )
 from app.jobs import BuildRequest, JobSource
-from app.routes.common import checked_map_id, error_responses
+from app.routes.common import MapIdPath, checked_map_id, error_responses
 from app.routes.jobs import job_info
 from app.schemas import CreateMapRequest, FailedMap, JobInfo, MapInfo, MapList
 from app.settings import Settings
 from app.state import AppState, get_state, iso
 from core.errors import InvalidInputError, SceneFormatError
 from core.io.mapio import Map
+from core.presets import STAGE_DEFAULTS, build_config
 
 router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
 State = Annotated[AppState, Depends(get_state)]
 
-_MULTIPART_SCHEMA = {
-    "type": "object", "required": ["map_id"],
-    "properties": {
-        "map_id": {"type": "string"}, "preset": {"type": "string", "enum": ["paper", "fast"]},
-        "config": {"type": "string", "description": "JSON object of config overrides"},
-        "scene_path": {"type": "string"},
-        "archive": {"type": "string", "format": "binary",
-                    "description": "tar, tar.gz/.bz2/.xz or zip of a scene directory"},
-    },
-}
-_CREATE_BODY = {"requestBody": {"required": True, "content": {
-    "application/json": {"schema": CreateMapRequest.model_json_schema()},
-    "multipart/form-data": {"schema": _MULTIPART_SCHEMA},
-}}}
+def _create_body() -> dict[str, Any]:
+    """POST /maps' request body: as strict as _submit (the model, the map id pattern, the
+    config keys, exactly one of `archive` and `scene_path`)."""
+    model = CreateMapRequest.model_json_schema()
+    props = model["properties"]
+    # JSON can only name a server-side scene: scene_path is required there (400 otherwise)
+    json_schema = model | {"required": ["map_id", "scene_path"], "properties": props | {
+        "scene_path": {k: v for k, v in props["scene_path"].items() if k != "anyOf"}
+        | {"type": "string"}}}
+    multipart = {
+        "type": "object", "required": ["map_id"], "additionalProperties": False,
+        "properties": {
+            "map_id": props["map_id"],
+            "preset": props["preset"],
+            "config": props["config"]["anyOf"][0]
+            | {"description": "JSON object of config overrides (a JSON part)"},
+            "scene_path": json_schema["properties"]["scene_path"],
+            "archive": {"type": "string", "format": "binary",
+                        "description": "tar, tar.gz/.bz2/.xz or zip of a scene directory"},
+        },
+        # exactly one scene source (400 otherwise)
+        "oneOf": [{"required": ["archive"]}, {"required": ["scene_path"]}],
+    }
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": json_schema},
+        "multipart/form-data": {"schema": multipart, "encoding": {
+            "config": {"contentType": "application/json"},
+            "archive": {"contentType": "application/x-tar, application/gzip, "
+                                       "application/x-bzip2, application/x-xz, "
+                                       "application/zip"}}},
+    }}}
+
+
+_CREATE_BODY = _create_body()
 
 
 def map_info(m: Map, default_map: str) -> MapInfo:
@@ -140,8 +161,6 @@ async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | Non
     except ValidationError as e:
         raise _validation_error(e) from e
     map_id = checked_map_id(req.map_id)
-    from core.presets import STAGE_DEFAULTS, build_config  # heavy-ish: on first use only
-
     if req.config is not None:
         _check_sections(req.config, STAGE_DEFAULTS)
     build_config(req.preset, req.config)  # unknown preset keys -> 400 now, not a failed job
@@ -168,8 +187,22 @@ async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | Non
     return job_info(job)
 
 
+# the map exists once its job has succeeded; what POST /maps creates at once is the job
+Responses = dict[int | str, dict[str, Any]]
+_JOB_LINK: Responses = {202: {
+    "description": "the build job (also in the Location header)",
+    "links": {"GetJob": {"operationId": "get_job_jobs__job_id__get",
+                         "parameters": {"job_id": "$response.body#/id"},
+                         "description": "poll the job: the map is served once it has succeeded"}}}}
+_DEFAULT_MAP_LINKS: Responses = {200: {"links": {
+    f"{name}DefaultMap": {"operationId": op,
+                          "parameters": {"map_id": "$response.body#/default_map"}}
+    for name, op in (("Get", "get_map_maps__map_id__get"),
+                     ("Delete", "delete_map_maps__map_id__delete"))}}}
+
+
 @router.post("/maps", status_code=202, response_model=JobInfo, openapi_extra=_CREATE_BODY,
-             responses=error_responses(400, 401, 403, 409, 413, 415, 422))
+             responses=_JOB_LINK | error_responses(400, 401, 403, 409, 413, 415, 422))
 async def create_map(request: Request, response: Response, state: State) -> JobInfo:
     """Start building map ``map_id`` from a scene (SCENE_FORMAT: cloud.ply, cameras.json,
     images/) in the background: 202 with the job (poll GET /jobs/{id}). The scene comes as an
@@ -215,7 +248,8 @@ async def create_map(request: Request, response: Response, state: State) -> JobI
     return info
 
 
-@router.get("/maps", response_model=MapList, responses=error_responses(401, 403))
+@router.get("/maps", response_model=MapList,
+            responses=_DEFAULT_MAP_LINKS | error_responses(401, 403))
 async def list_maps(state: State) -> MapList:
     """Every loaded map, and the map directories that failed to load (with the reason)."""
     default = state.settings.default_map
@@ -226,13 +260,13 @@ async def list_maps(state: State) -> MapList:
 
 @router.get("/maps/{map_id}", response_model=MapInfo,
             responses=error_responses(400, 401, 403, 404, 422))
-async def get_map(map_id: str, state: State) -> MapInfo:
+async def get_map(map_id: MapIdPath, state: State) -> MapInfo:
     return map_info(state.registry.get(checked_map_id(map_id)), state.settings.default_map)
 
 
 @router.delete("/maps/{map_id}", status_code=204, response_class=Response,
                responses=error_responses(400, 401, 403, 404, 409, 422))
-async def delete_map(map_id: str, state: State, force: bool = False) -> Response:
+async def delete_map(map_id: MapIdPath, state: State, force: bool = False) -> Response:
     """Stop serving a map and delete its files. The default map is only deleted with
     ``force=true`` (readiness then fails until a map of that id is built again); a map with a
     job in progress cannot be deleted (409)."""

@@ -1,0 +1,156 @@
+"""The OpenAPI document declares what the server enforces, and 405s name every method a path
+serves (issue 12: schemathesis' positive/negative data and Allow header checks; `make fuzz`
+runs schemathesis itself against a live server)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jsonschema_rs
+import pytest
+
+from app.main import create_app
+from app.settings import Settings
+from core.errors import InvalidInputError
+from core.io.mapio import check_map_id
+from tests.app.conftest import ADMIN, Demo, assert_error, image_file, serve
+
+HTTP_METHODS = ("get", "put", "post", "delete", "options", "head", "patch", "trace")
+
+
+@pytest.fixture(scope="module")
+def doc() -> dict[str, Any]:
+    return create_app(Settings.model_construct()).openapi()
+
+
+def _operation(doc: dict[str, Any], method: str, path: str) -> dict[str, Any]:
+    op: dict[str, Any] = doc["paths"][path][method]
+    return op
+
+
+def _param(doc: dict[str, Any], method: str, path: str, name: str) -> dict[str, Any]:
+    p = next(p for p in _operation(doc, method, path)["parameters"] if p["name"] == name)
+    schema: dict[str, Any] = p["schema"]
+    return schema
+
+
+def _body(doc: dict[str, Any], method: str, path: str, media_type: str) -> dict[str, Any]:
+    content = _operation(doc, method, path)["requestBody"]["content"][media_type]
+    schema = content["schema"]
+    if "$ref" in schema:
+        schema = doc["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+    out: dict[str, Any] = schema
+    return out
+
+
+def _valid(schema: dict[str, Any], value: object) -> bool:
+    # JSON Schema's own (ECMA-262) regex semantics, as a client's or schemathesis' validator
+    return bool(jsonschema_rs.Draft202012Validator(schema).is_valid(value))
+
+
+def _server_accepts_map_id(map_id: str) -> bool:
+    try:
+        check_map_id(map_id)
+    except InvalidInputError:
+        return False
+    return True
+
+
+MAP_IDS = ["demo", "a", "0", "a-b_c", "x" * 64, "x" * 65, "", "Demo", "-a", "_a", "a/b", "..",
+           "../demo", "demo\n", "\ndemo", "demo\r\n", " demo", "dé", "a.b", "d\x00emo"]
+
+
+def test_map_id_pattern_is_what_the_server_enforces(doc: dict[str, Any]) -> None:
+    for method in ("get", "delete"):
+        schema = _param(doc, method, "/maps/{map_id}", "map_id")
+        assert [m for m in MAP_IDS if _valid(schema, m)] == [
+            m for m in MAP_IDS if _server_accepts_map_id(m)]
+    for media_type in ("application/json", "multipart/form-data"):
+        schema = _body(doc, "post", "/maps", media_type)["properties"]["map_id"]
+        assert [m for m in MAP_IDS if _valid(schema, m)] == [
+            m for m in MAP_IDS if _server_accepts_map_id(m)]
+    # /localize: omitted or empty is the default map
+    schema = _body(doc, "post", "/localize", "multipart/form-data")["properties"]["map_id"]
+    assert [m for m in MAP_IDS if _valid(schema, m)] == [
+        m for m in MAP_IDS if m == "" or _server_accepts_map_id(m)]
+
+
+def test_localize_form_fields_declare_their_constraints(doc: dict[str, Any]) -> None:
+    body = _body(doc, "post", "/localize", "multipart/form-data")
+    props = body["properties"]
+    assert set(body["required"]) == {"image", "fx", "fy", "cx", "cy"}
+    for name in ("fx", "fy"):
+        assert props[name]["type"] == "number" and props[name]["exclusiveMinimum"] == 0
+    for name in ("cx", "cy"):
+        assert props[name]["type"] == "number" and props[name]["minimum"] == -0.5
+    for name in ("width", "height"):  # a form part is never null: no {"type": "null"} branch
+        assert props[name]["type"] == "integer" and props[name]["exclusiveMinimum"] == 0
+        assert "anyOf" not in props[name]
+    assert props["map_id"]["type"] == "string" and "anyOf" not in props["map_id"]
+    encoding = _operation(doc, "post", "/localize")["requestBody"]["content"][
+        "multipart/form-data"]["encoding"]
+    assert encoding["image"]["contentType"] == "image/jpeg, image/png"
+
+
+def test_create_map_bodies_are_as_strict_as_the_server(doc: dict[str, Any]) -> None:
+    js = _body(doc, "post", "/maps", "application/json")
+    mp = _body(doc, "post", "/maps", "multipart/form-data")
+    cfg = {"localize": {"min_probability": 0.6}, "features3d": {"sift3d": {"edge_ratio": 5}}}
+    accepted = [{"map_id": "x", "scene_path": "s"},
+                {"map_id": "x", "scene_path": "s", "preset": "paper", "config": cfg}]
+    refused = [{"map_id": "x"},  # neither archive nor scene_path: 400
+               {"map_id": "x", "scene_path": None},
+               {"map_id": "", "scene_path": "s"},
+               {"map_id": "x", "scene_path": "s", "extra": 1},  # 422
+               {"map_id": "x", "scene_path": "s", "preset": "best"},
+               {"map_id": "x", "scene_path": "s\x00"},
+               {"map_id": "x", "scene_path": "s", "config": {"nope": 1}},
+               {"map_id": "x", "scene_path": "s", "config": {"localize": 5}},
+               {"map_id": "x", "scene_path": "s", "config": {"pose": {"nope": 1}}},
+               {"map_id": "x", "scene_path": "s", "config": {"localize": {"min_probability": 0.3}}},
+               {"map_id": "x", "scene_path": "s", "config": {"localize": {"min_probability": 1}}}]
+    assert [_valid(js, b) for b in accepted] == [True] * len(accepted)
+    assert [_valid(js, b) for b in refused] == [False] * len(refused)
+    assert _valid(mp, {"map_id": "x", "archive": "...", "config": cfg})
+    assert _valid(mp, {"map_id": "x", "scene_path": "s"})
+    assert not _valid(mp, {"map_id": "x", "archive": "...", "scene_path": "s"})  # exactly one
+    assert not _valid(mp, {"map_id": "x"})
+    assert not _valid(mp, {"map_id": "x", "scene_path": "s", "other": "1"})
+    encoding = _operation(doc, "post", "/maps")["requestBody"]["content"][
+        "multipart/form-data"]["encoding"]
+    assert encoding["config"]["contentType"] == "application/json"
+    assert "application/gzip" in encoding["archive"]["contentType"]
+
+
+def test_job_id_pattern_and_links(doc: dict[str, Any]) -> None:
+    schema = _param(doc, "get", "/jobs/{job_id}", "job_id")
+    assert _valid(schema, "0123456789abcdef" * 2)
+    assert not any(_valid(schema, j) for j in ("0123", "0123456789ABCDEF" * 2, "x" * 32))
+    op_ids = {op["operationId"] for item in doc["paths"].values()
+              for m, op in item.items() if m in HTTP_METHODS}
+    links = [link for item in doc["paths"].values() for m, op in item.items()
+             if m in HTTP_METHODS for r in op["responses"].values()
+             for link in r.get("links", {}).values()]
+    assert links and all(link["operationId"] in op_ids for link in links)
+    job_link = _operation(doc, "post", "/maps")["responses"]["202"]["links"]["GetJob"]
+    assert job_link["parameters"] == {"job_id": "$response.body#/id"}
+
+
+@pytest.mark.anyio
+async def test_job_ids_outside_the_pattern_are_404(models: Path) -> None:
+    """The pattern is the form of the ids POST /maps issues; any other id is no job (404)."""
+    async with serve(models) as (_, c):
+        for job_id in ("not-a-job", "0" * 32, "0" * 33):
+            assert_error(await c.get(f"/jobs/{job_id}", headers=ADMIN), 404, "job_not_found")
+
+
+@pytest.mark.anyio
+async def test_empty_optional_form_fields_are_the_defaults(models: Path, demo: Demo) -> None:
+    """The schema has no null for map_id/width/height: an empty part is "not given"."""
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data),
+                         data=q.form(map_id="", width="", height=""))
+    assert r.status_code == 200, r.text
+    assert r.json()["map_id"] == "demo"
