@@ -7,7 +7,7 @@ DEMO_SCENE := models/.demo-scene
 DEMO_MAP := models/demo
 PORT ?= 8000
 
-.PHONY: setup test lint typecheck serve demo-map bench clean openapi
+.PHONY: setup test lint typecheck serve demo-map bench clean openapi fuzz
 
 setup: $(STAMP)
 
@@ -34,6 +34,12 @@ serve: demo-map
 
 openapi: setup
 	$(BIN)/python -m app.openapi_export openapi/openapi.json
+
+# schemathesis (every check) against the real app under uvicorn on a free loopback port, with a
+# tiny map built on the spot (scripts/fuzz.py): ~35 s here, schemathesis stopped (a failure)
+# after 120 s
+fuzz: setup
+	$(BIN)/python scripts/fuzz.py
 
 bench: demo-map
 	$(BIN)/python bench/bench_localize.py $(DEMO_MAP) --scene $(DEMO_SCENE) --out bench/results/localize-demo.json
