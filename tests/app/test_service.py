@@ -83,6 +83,8 @@ async def test_metrics_are_per_app(models: Path, demo: Demo) -> None:
 
 def test_openapi_file_matches_the_app() -> None:
     assert OPENAPI.is_file(), "run `make openapi`"
+    # (the document lists the config options of core.presets.STAGE_DEFAULTS: a new option
+    # changes it too)
     assert OPENAPI.read_text() == openapi_text(), "openapi/openapi.json drifted: `make openapi`"
     doc = json.loads(OPENAPI.read_text())
     assert {"/localize", "/maps", "/maps/{map_id}", "/jobs/{job_id}", "/healthz", "/readyz",
