@@ -122,8 +122,8 @@ METHODS: dict[str, Callable[[np.ndarray, np.ndarray, Camera, Mapping[str, Any],
 }
 
 
-def _residuals(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray, camera: Camera
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def reprojection_residuals(R: np.ndarray, t: np.ndarray, uv: np.ndarray, X: np.ndarray,
+                           camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals (N, 2) px, Jacobian (N, 2, 6) w.r.t. a left rotation update and t, in-front."""
     RX = X @ R.T
     Xc = RX + t
@@ -152,7 +152,7 @@ def _refine_lm(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, scale:
                max_iterations: int = 30) -> Pose:
     """Robust LM (IRLS, Huber on the error norm with ``scale`` px) of ``pose`` on the matches."""
     R, t, lam = pose.R.copy(), pose.t.copy(), 1e-3
-    r, J, valid = _residuals(R, t, uv, X, camera)
+    r, J, valid = reprojection_residuals(R, t, uv, X, camera)
     cost = _huber_cost(r, valid, scale)
     for _ in range(max_iterations):
         converged = False
@@ -167,7 +167,7 @@ def _refine_lm(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, scale:
                 return Pose(R, t)
             dR, _ = cv2.Rodrigues(delta[:3])
             R_new, t_new = dR @ R, t + delta[3:]  # Xc = exp(w) R X + t + dt
-            r_new, J_new, valid_new = _residuals(R_new, t_new, uv, X, camera)
+            r_new, J_new, valid_new = reprojection_residuals(R_new, t_new, uv, X, camera)
             cost_new = _huber_cost(r_new, valid_new, scale)
             if cost_new <= cost:
                 R, t, r, J, valid = R_new, t_new, r_new, J_new, valid_new

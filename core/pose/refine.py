@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import poselib
 from scipy.spatial import cKDTree
@@ -42,6 +43,7 @@ from core.config import merge_config
 from core.errors import InvalidInputError
 from core.features.lift import LiftedFeatures
 from core.geometry import Camera, Pose, project
+from core.pose.estimate import reprojection_residuals
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,        # off in the paper preset (the method as published)
@@ -58,6 +60,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "rounds": 1,             # guided matching + solve repeated around the new pose
     "min_inliers": 20,       # fewer guided inliers: keep the coarse pose
     "learned_threshold_px": 0.0,  # T of the learned matches in the support (0 = pose threshold)
+    "max_view_offset_px": 0.0,  # training views disagreeing by more: keep the coarse pose (0 = off)
+    "view_offsets": False,   # solve the pose with one 2D offset per training view (zero-sum)
     "seed": 0,
 }
 
@@ -77,15 +81,17 @@ class Refinement:
     cost_before: float
     cost_after: float
     reason: str | None
+    view_offset_px: float = float("nan")  # core.pose.refine.view_offset_px of the candidate
 
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     pos = ("radius_px", "threshold_px", "distinct_m", "max_descriptor_distance",
-           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px")
+           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px", "max_view_offset_px")
     for key in pos:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_threshold_px")):
+                or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_threshold_px",
+                                                     "max_view_offset_px")):
             raise InvalidInputError(f"refine.{key} must be a positive number, got {v!r}")
     r = cfg["ratio"]
     if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r <= 1:
@@ -95,8 +101,9 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
             raise InvalidInputError(f"refine.{key} must be an integer >= {low}, got {v!r}")
-    if not isinstance(cfg["enabled"], bool):
-        raise InvalidInputError("refine.enabled must be true or false")
+    for key in ("enabled", "view_offsets"):
+        if not isinstance(cfg[key], bool):
+            raise InvalidInputError(f"refine.{key} must be true or false")
 
 
 def nearest_views(lifted: LiftedFeatures, pose: Pose, cfg: Mapping[str, Any]) -> np.ndarray:
@@ -113,8 +120,8 @@ def nearest_views(lifted: LiftedFeatures, pose: Pose, cfg: Mapping[str, Any]) ->
 def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, camera: Camera,
                    lifted: LiftedFeatures, views: np.ndarray, cfg: Mapping[str, Any]
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Query keypoint indices (M,) and lifted 3D points (M, 3) matched around ``pose``."""
-    empty = (np.zeros(0, np.int64), np.zeros((0, 3)))
+    """Query keypoint indices (M,) and lifted keypoint indices (M,) matched around ``pose``."""
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(views) == 0 or len(keypoints) == 0:
         return empty
     sel = np.concatenate([np.arange(lifted.offsets[v], lifted.offsets[v + 1]) for v in views])
@@ -150,24 +157,107 @@ def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, c
     order = np.argsort(b2[i2], kind="stable")  # one query keypoint per lifted keypoint
     _, first = np.unique(li[order], return_index=True)
     keep = np.sort(order[first])
-    return i2[keep].astype(np.int64), lifted.xyz[li[keep]]
+    return i2[keep].astype(np.int64), li[keep].astype(np.int64)
 
 
-def _inliers(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float) -> int:
+def view_debiased(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
+                  view: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (N, 2) px of ``pose`` and in-front mask (N,). With ``view`` (N,) the training
+    view of each match, each view's median residual among its matches within 3 ``thr``
+    (views with at least 8), minus the mean of those medians (the zero-sum gauge of
+    ``solve_view_offsets``), is taken off its residuals."""
+    p, z = project(camera.K, pose, X)
+    r = p - uv
+    if view is None or len(uv) == 0:
+        return r, z > 0
+    near = (z > 0) & (np.sum(r * r, axis=1) < (3 * thr) ** 2)
+    meds = {}
+    for v in np.unique(view[near]):
+        sel = near & (view == v)
+        if sel.sum() >= 8:
+            meds[int(v)] = np.median(r[sel], axis=0)
+    if len(meds) >= 2:
+        mean = np.mean(list(meds.values()), axis=0)
+        for v, med in meds.items():
+            r[view == v] -= med - mean
+    return r, z > 0
+
+
+def _inliers(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
+             view: np.ndarray | None = None) -> int:
     if len(uv) == 0:
         return 0
-    p, z = project(camera.K, pose, X)
-    e2 = np.sum((p - uv) ** 2, axis=1)
-    return int(np.sum((z > 0) & (e2 < thr * thr)))
+    r, front = view_debiased(pose, uv, X, camera, thr, view)
+    return int(np.sum(front & (np.sum(r * r, axis=1) < thr * thr)))
 
 
-def msac_cost(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float) -> float:
-    """``sum min(e^2 / thr^2, 1)`` over matches (N, 2) px <-> (N, 3) m; behind the camera: 1."""
+def view_offset_px(pose: Pose, uv: np.ndarray, X: np.ndarray, view: np.ndarray,
+                   camera: Camera, thr: float, min_per_view: int = 8) -> float:
+    """How far the training views disagree under ``pose``: for each view with at least
+    ``min_per_view`` guided inliers (error < ``thr`` px), the norm of its inliers' median
+    residual vector (px); the median of these over views (0 when fewer than two views).
+    Views whose poses agree with each other and the cloud leave zero-mean residuals; a view
+    whose pose is off shifts all its points alike."""
     if len(uv) == 0:
         return 0.0
     p, z = project(camera.K, pose, X)
-    e2 = np.sum((p - uv) ** 2, axis=1) / (thr * thr)
-    return float(np.sum(np.where((z > 0) & np.isfinite(e2), np.minimum(e2, 1.0), 1.0)))
+    r = p - uv
+    inl = (z > 0) & (np.sum(r * r, axis=1) < thr * thr)
+    offs = [float(np.linalg.norm(np.median(r[inl & (view == v)], axis=0)))
+            for v in np.unique(view[inl]) if np.sum(inl & (view == v)) >= min_per_view]
+    return float(np.median(offs)) if len(offs) >= 2 else 0.0
+
+
+def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: Camera,
+                       init: Pose, scale: float, iterations: int = 10
+                       ) -> tuple[Pose, np.ndarray, np.ndarray]:
+    """Pose and one 2D offset per training view, jointly (robust Gauss-Newton, Huber at
+    ``scale`` px): residual_i = project(pose, X_i) - uv_i + offset[view_i], with the offsets
+    summing to zero. A training view whose pose is off shifts all its lifted points in the
+    query image alike; its offset absorbs that, and the zero-sum gauge makes the pose the
+    views' consensus (independent view errors average out instead of the view with most
+    matches pulling the pose). Returns (pose, offsets (V, 2) px, the views (V,))."""
+    vids, inv = np.unique(view, return_inverse=True)
+    nv = len(vids)
+    R, t = init.R.copy(), init.t.copy()
+    off = np.zeros((nv, 2))
+    n = 6 + 2 * nv
+    C = np.zeros((2, n))  # sum of offsets = 0
+    C[0, 6::2] = C[1, 7::2] = 1.0
+    for _ in range(iterations):
+        r, J, valid = reprojection_residuals(R, t, uv, X, camera)
+        r = r + off[inv]
+        e = np.linalg.norm(r, axis=1)
+        w = np.where(valid, np.minimum(1.0, scale / np.maximum(e, 1e-9)), 0.0)
+        A = np.zeros((len(uv), 2, n))
+        A[:, :, :6] = J
+        A[np.arange(len(uv)), 0, 6 + 2 * inv] = 1.0
+        A[np.arange(len(uv)), 1, 7 + 2 * inv] = 1.0
+        H = np.einsum("m,mki,mkj->ij", w, A, A) + 1e-9 * np.eye(n)
+        g = np.einsum("m,mki,mk->i", w, A, r)
+        K = np.block([[H, C.T], [C, np.zeros((2, 2))]])
+        rhs = -np.concatenate([g, C @ np.concatenate([np.zeros(6), off.ravel()])])
+        try:
+            d = np.linalg.solve(K, rhs)[:n]
+        except np.linalg.LinAlgError:
+            break
+        dR, _ = cv2.Rodrigues(d[:3])
+        R, t = dR @ R, t + d[3:6]
+        off = off + d[6:].reshape(nv, 2)
+        if np.linalg.norm(d) < 1e-9:
+            break
+    return Pose(R, t).orthonormalized(), off, vids
+
+
+def msac_cost(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
+              view: np.ndarray | None = None) -> float:
+    """``sum min(e^2 / thr^2, 1)`` over matches (N, 2) px <-> (N, 3) m; behind the camera: 1.
+    With ``view``, on the view-debiased residuals (``view_debiased``)."""
+    if len(uv) == 0:
+        return 0.0
+    r, front = view_debiased(pose, uv, X, camera, thr, view)
+    e2 = np.sum(r * r, axis=1) / (thr * thr)
+    return float(np.sum(np.where(front & np.isfinite(e2), np.minimum(e2, 1.0), 1.0)))
 
 
 def _solve(uv: np.ndarray, X: np.ndarray, camera: Camera, init: Pose, cfg: Mapping[str, Any]
@@ -207,29 +297,42 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
     thr = float(cfg["threshold_px"])
     pose = coarse
     uv = X = np.zeros((0, 2))
+    li = np.zeros(0, np.int64)
     for _ in range(int(cfg["rounds"])):
         views = nearest_views(lifted, pose, cfg)
-        i2, X = guided_matches(pose, kp, descriptors, camera, lifted, views, cfg)
-        uv = kp[i2]
+        i2, li = guided_matches(pose, kp, descriptors, camera, lifted, views, cfg)
+        uv, X = kp[i2], lifted.xyz[li]
         if len(uv) < int(cfg["min_inliers"]):
             break
         found = _solve(uv, X, camera, pose, cfg)
         if found is None:
             break
         pose = found
+        if cfg["view_offsets"]:
+            p, z = project(camera.K, pose, X)
+            near = (z > 0) & (np.sum((p - uv) ** 2, axis=1) < (3 * thr) ** 2)
+            if near.sum() >= int(cfg["min_inliers"]):
+                pose, _, _ = solve_view_offsets(uv[near], X[near], lifted.image[li][near],
+                                                camera, pose, thr / 2)
     nan = float("nan")
     if len(uv) < int(cfg["min_inliers"]) or pose is coarse:
         n_in = _inliers(coarse, uv, X, camera, thr) if len(uv) else 0
         return Refinement(coarse, False, len(uv), n_in, nan, nan,
-                          f"too few guided matches ({len(uv)})")
-    before = msac_cost(coarse, l2, l3, camera, lthr) + msac_cost(coarse, uv, X, camera, thr)
-    after = msac_cost(pose, l2, l3, camera, lthr) + msac_cost(pose, uv, X, camera, thr)
-    n_after = _inliers(pose, uv, X, camera, thr)
-    n_before = _inliers(coarse, uv, X, camera, thr)
+                          f"too few guided matches ({len(uv)})", nan)
+    view = lifted.image[li] if cfg["view_offsets"] else None
+    before = msac_cost(coarse, l2, l3, camera, lthr) + msac_cost(coarse, uv, X, camera, thr, view)
+    after = msac_cost(pose, l2, l3, camera, lthr) + msac_cost(pose, uv, X, camera, thr, view)
+    n_after = _inliers(pose, uv, X, camera, thr, view)
+    n_before = _inliers(coarse, uv, X, camera, thr, view)
+    offset = view_offset_px(pose, uv, X, lifted.image[li], camera, thr)
+    reason = None
     if n_after < int(cfg["min_inliers"]):
-        return Refinement(coarse, False, len(uv), n_before, before, after,
-                          f"too few guided inliers ({n_after})")
-    if after > before:
-        return Refinement(coarse, False, len(uv), n_before, before, after,
-                          "refined pose less supported than the coarse one")
-    return Refinement(pose, True, len(uv), n_after, before, after, None)
+        reason = f"too few guided inliers ({n_after})"
+    elif after > before:
+        reason = "refined pose less supported than the coarse one"
+    elif float(cfg["max_view_offset_px"]) > 0 and offset > float(cfg["max_view_offset_px"]):
+        reason = (f"the training views disagree by {offset:.2f} px under the refined pose "
+                  "(their poses are inconsistent with each other and the cloud)")
+    if reason is not None:
+        return Refinement(coarse, False, len(uv), n_before, before, after, reason, offset)
+    return Refinement(pose, True, len(uv), n_after, before, after, None, offset)

@@ -1,5 +1,7 @@
 """Guided refinement on known geometry: lifted points with exact projections."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -111,3 +113,30 @@ def test_bad_config_is_rejected(bad):
     truth, _, uv, desc, lifted = _scene(rng, n=60)
     with pytest.raises(InvalidInputError, match="refine"):
         refine_pose(truth, uv, desc, CAM, lifted, {"enabled": True} | bad)
+
+
+def test_view_offsets_average_out_training_view_errors():
+    """Each training view's lifted points shifted as by its own pose error (2-3 cm, several
+    px): RANSAC at 3 px follows one view; one offset per view (zero-sum) takes the views'
+    consensus and lands far closer to the truth."""
+    from core.pose.refine import solve_view_offsets
+
+    rng = np.random.default_rng(5)
+    truth, pts, uv, desc, lifted = _scene(rng, n=3000)
+    shift = rng.normal(0, 1, (6, 3))
+    shift *= 0.025 / np.linalg.norm(shift, axis=1, keepdims=True)
+    shift -= shift.mean(axis=0)  # the views' errors average to zero
+    moved = dataclasses.replace(lifted, xyz=lifted.xyz + shift[lifted.image])
+    coarse = _perturb(truth, 0.2, 0.01)
+    plain = refine_pose(coarse, uv, desc, CAM, moved, {"enabled": True})
+    debiased = refine_pose(coarse, uv, desc, CAM, moved,
+                           {"enabled": True, "view_offsets": True})
+    e_plain = pose_errors(truth, plain.cam_from_world)[0]
+    e_deb = pose_errors(truth, debiased.cam_from_world)[0]
+    assert debiased.accepted and e_deb < 0.6 * e_plain and e_deb < 0.005
+    # offsets alone: exact points, zero offsets recovered
+    view = lifted.image[:300]
+    pose, off, vids = solve_view_offsets(
+        project(CAM.K, truth, lifted.xyz[:300])[0], lifted.xyz[:300], view, CAM, coarse, 1.5)
+    assert np.abs(off).max() < 1e-6 and pose_errors(truth, pose)[0] < 1e-6
+    assert vids.tolist() == sorted(set(view.tolist()))
