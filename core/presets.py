@@ -65,8 +65,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         # SIFT on queries scaled to 512 px (K follows): measured on the 7-Scenes development
         # queries, latency -20 % at the same accuracy (fewer, steadier keypoints)
         "localize": {"max_image_side": 512},
-        # guided refinement around the pose (core.pose.refine): beyond the paper
-        "refine": {"enabled": True},
+        # guided refinement around the pose (core.pose.refine), beyond the paper: one 2D offset
+        # per training view, 16 views, 5 px. Chosen on validation splits held out of the report
+        # splits: realistic synthetic room seed 11 (median 0.90 cm / 0.25 deg without it, 1.83 /
+        # 0.35 plain, 0.49 / 0.15 so) and 7-Scenes frames 455-549 / 3 of a map of frames 0-449
+        # (3.07 cm / 0.79 deg without it, 3.86 / 1.79 plain, 3.47 / 1.27 so, against ICP
+        # references: there it does not help; README)
+        "refine": {"enabled": True, "view_offsets": True, "views": 16, "threshold_px": 5.0},
     },
 }
 # The embedded demo map (`make serve`, the Docker image): the fast preset with its matcher
