@@ -229,12 +229,20 @@ def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: 
         r = r + off[inv]
         e = np.linalg.norm(r, axis=1)
         w = np.where(valid, np.minimum(1.0, scale / np.maximum(e, 1e-9)), 0.0)
-        A = np.zeros((len(uv), 2, n))
-        A[:, :, :6] = J
-        A[np.arange(len(uv)), 0, 6 + 2 * inv] = 1.0
-        A[np.arange(len(uv)), 1, 7 + 2 * inv] = 1.0
-        H = np.einsum("m,mki,mkj->ij", w, A, A) + 1e-9 * np.eye(n)
-        g = np.einsum("m,mki,mk->i", w, A, r)
+        # normal equations by blocks: pose (6), then the offsets (2 per view, identity rows)
+        WJ = w[:, None, None] * J  # (M, 2, 6)
+        H = np.zeros((n, n))
+        H[:6, :6] = np.einsum("mki,mkj->ij", WJ, J)
+        per_view = np.zeros((nv, 2, 6))
+        np.add.at(per_view, inv, WJ)
+        H[6:, :6] = per_view.reshape(2 * nv, 6)
+        H[:6, 6:] = H[6:, :6].T
+        H[6:, 6:] = np.diag(np.repeat(np.bincount(inv, weights=w, minlength=nv), 2))
+        H += 1e-9 * np.eye(n)
+        g = np.zeros(n)
+        g[:6] = np.einsum("mki,mk->i", WJ, r)
+        g[6::2] = np.bincount(inv, weights=w * r[:, 0], minlength=nv)
+        g[7::2] = np.bincount(inv, weights=w * r[:, 1], minlength=nv)
         K = np.block([[H, C.T], [C, np.zeros((2, 2))]])
         rhs = -np.concatenate([g, C @ np.concatenate([np.zeros(6), off.ravel()])])
         try:
