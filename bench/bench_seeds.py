@@ -14,6 +14,9 @@ stored config, or that config with the ``--pose`` overrides for every map) runs 
 fraction within (5 cm, 5 deg) per seed (the definitions of ``core.metrics.summarize``), their
 mean and spread over seeds; with two or more maps, each map minus the first, averaged over
 seeds, with a 95 % paired bootstrap interval over queries.
+
+It measures the pose stage only: the guided refinement (core.pose.refine) is not run; for
+seed-averaged accuracy with it, use ``bench_peer.py --seeds N`` (which localizes in full).
 """
 
 from __future__ import annotations
