@@ -64,10 +64,10 @@ def test_alpha_pairing_is_one_to_one_and_nearest_wins():
     kp2d = np.array([[11.2, 10.0], [10.5, 10.0], [53.0, 50.0], [90.0, 80.0]])
     ip, ik, d = pair_one_to_one(proj, kp2d, alpha=5.0)
     pairs = set(zip(ip.tolist(), ik.tolist(), strict=True))
-    assert (0, 1) in pairs  # 0.5 px beats 1.2 px
-    assert (1, 0) not in pairs or (0, 0) not in pairs
-    assert (2, 2) in pairs
-    assert all(p[0] != 3 for p in pairs)  # 10 px > alpha
+    # projection 0 takes keypoint 1 (0.5 px beats 1.2 px); projection 1 is then left with
+    # keypoint 0 (0.8 px, and keypoint 0's nearest projection is 1: mutual); 2 pairs with 2
+    # (3 px); projection 3 has nothing within alpha (10 px)
+    assert pairs == {(0, 1), (1, 0), (2, 2)}
     assert len(set(ip.tolist())) == len(ip) and len(set(ik.tolist())) == len(ik)
     assert np.all(d < 5.0)
 
