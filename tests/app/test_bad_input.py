@@ -60,15 +60,17 @@ async def test_image_content_errors(models: Path, demo: Demo, jpeg: bytes) -> No
 
 
 async def test_corrupt_png_body_is_400(models: Path, demo: Demo) -> None:
-    """Well-formed chunk structure, undecodable pixel data."""
+    """Well-formed chunk structure (IHDR ... IEND), undecodable pixel data."""
     q = demo.queries[0]
     data = bytearray(q.data)
+    # bytes 100..4000 lie inside the first IDAT chunk: the chunk walk still reaches IEND, but
+    # the zeroed zlib stream is invalid (a stored block whose LEN/NLEN do not match) and the
+    # chunk CRC is wrong, so libpng cannot decode it at all (no partial image)
+    assert data[37:41] == b"IDAT" and 41 + struct.unpack(">I", data[33:37])[0] >= 4000
     data[100:4000] = b"\x00" * 3900
     async with serve(models) as (_, c):
         r = await c.post("/localize", files=image_file(bytes(data)), data=q.form())
-    assert r.status_code in (200, 400), r.text  # libpng may still decode a damaged IDAT
-    if r.status_code == 400:
-        assert_error(r, 400, "invalid_image")
+    assert_error(r, 400, "invalid_image")
 
 
 async def test_size_limits(models: Path, demo: Demo) -> None:
