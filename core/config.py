@@ -21,6 +21,9 @@ def merge_config(default: Mapping[str, Any], override: Mapping[str, Any] | None,
             raise InvalidInputError(f"unknown option {where}.{key}; known: {sorted(out)}")
         if isinstance(out[key], dict) and isinstance(value, Mapping):
             out[key] = merge_config(out[key], value, f"{where}.{key}")
+        elif isinstance(out[key], dict):
+            raise InvalidInputError(f"{where}.{key} must be an object of options, "
+                                    f"got {type(value).__name__}")
         else:
             out[key] = copy.deepcopy(value)
     return out

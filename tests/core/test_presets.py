@@ -25,3 +25,10 @@ def test_min_probability_that_would_have_no_effect_is_refused(value: object) -> 
 def test_min_probability_from_one_half_up_is_kept(value: float) -> None:
     cfg = build_config("paper", {"localize": {"min_probability": value}})
     assert cfg["localize"]["min_probability"] == value
+
+
+def test_a_section_replaced_by_a_non_object_is_refused():
+    with pytest.raises(InvalidInputError, match="config.pose must be an object"):
+        build_config("fast", {"pose": 5})
+    with pytest.raises(InvalidInputError, match="config.matcher.fine must be an object"):
+        build_config("fast", {"matcher": {"fine": [1, 2]}})
