@@ -1,11 +1,13 @@
 """Stored maps: round trip, checksums, atomic replacement, id validation."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from core.errors import InvalidInputError, MapFormatError, MapNotFoundError
+from core.io import mapio
 from core.io.mapio import check_map_id, load_map, save_map
 from tests.core.matching.test_matcher import SMALL, generated
 
@@ -65,10 +67,72 @@ def test_version_1_maps_still_load(tmp_path, matcher):
     assert m.lifted is None
 
 
-def test_replace_is_atomic_and_leaves_no_staging(tmp_path, matcher):
-    _save(tmp_path / "m1", matcher, "first")
-    _save(tmp_path / "m1", matcher, "second")
-    assert load_map(tmp_path / "m1").meta["tag"] == "second"
+def _reader_view(path):
+    """What a concurrent reader gets at ``path``: a complete map's tag, or None (no map)."""
+    try:
+        return load_map(path).meta["tag"]
+    except MapNotFoundError:
+        return None
+
+
+def test_replace_is_atomic_and_leaves_no_staging(tmp_path, matcher, monkeypatch):
+    """A reader running at every rename of the swap sees the complete old map or the complete
+    new one (or, between the two renames of replace_dir, no map), never a partial map."""
+    dst = tmp_path / "m1"
+    _save(dst, matcher, "first")
+    real_replace = mapio.os.replace
+    seen = []
+
+    def replace_with_reader(src, target):
+        src, target = Path(src), Path(target)
+        if src.name.startswith(".m1.staging-"):
+            # the staged map is fully written (every file, checksums) before it is renamed
+            assert load_map(src).meta["tag"] == "second"
+        seen.append(_reader_view(dst))  # load_map raises on any half-written file
+        real_replace(src, target)
+        seen.append(_reader_view(dst))
+
+    monkeypatch.setattr(mapio.os, "replace", replace_with_reader)
+    _save(dst, matcher, "second")
+    monkeypatch.undo()
+    assert seen, "the new map must be put in place by a rename, not written in place"
+    states = [t for i, t in enumerate(seen) if i == 0 or t != seen[i - 1]]
+    # complete old map until the swap, then the complete new one; never back, never partial
+    assert states in (["first", "second"], ["first", None, "second"]), seen
+    assert load_map(dst).meta["tag"] == "second"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m1"]
+
+
+def test_failed_swap_keeps_the_old_map_and_leaves_no_staging(tmp_path, matcher, monkeypatch):
+    dst = tmp_path / "m1"
+    _save(dst, matcher, "first")
+    real_replace = mapio.os.replace
+
+    def fail_on_staging(src, target):
+        if Path(src).name.startswith(".m1.staging-"):
+            raise OSError("disk full")
+        real_replace(src, target)
+
+    monkeypatch.setattr(mapio.os, "replace", fail_on_staging)
+    with pytest.raises(OSError, match="disk full"):
+        _save(dst, matcher, "second")
+    monkeypatch.undo()
+    assert load_map(dst).meta["tag"] == "first"  # rolled back, complete
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m1"]
+
+
+def test_failed_write_keeps_the_old_map_and_leaves_no_staging(tmp_path, matcher, monkeypatch):
+    dst = tmp_path / "m1"
+    _save(dst, matcher, "first")
+
+    def fail(*_a, **_k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(mapio, "_fsync_dir", fail)  # after the files, before the swap
+    with pytest.raises(OSError, match="disk full"):
+        _save(dst, matcher, "second")
+    monkeypatch.undo()
+    assert load_map(dst).meta["tag"] == "first"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m1"]
 
 
