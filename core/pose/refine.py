@@ -257,6 +257,17 @@ def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: 
     return Pose(R, t).orthonormalized(), off, vids
 
 
+def _support(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
+             view: np.ndarray | None) -> tuple[float, int]:
+    """(MSAC cost, inlier count) of the guided matches, from one ``view_debiased`` pass."""
+    if len(uv) == 0:
+        return 0.0, 0
+    r, front = view_debiased(pose, uv, X, camera, thr, view)
+    e2 = np.sum(r * r, axis=1) / (thr * thr)
+    ok = front & np.isfinite(e2)
+    return float(np.sum(np.where(ok, np.minimum(e2, 1.0), 1.0))), int(np.sum(ok & (e2 < 1.0)))
+
+
 def msac_cost(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
               view: np.ndarray | None = None) -> float:
     """``sum min(e^2 / thr^2, 1)`` over matches (N, 2) px <-> (N, 3) m; behind the camera: 1.
@@ -328,10 +339,10 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
         return Refinement(coarse, False, len(uv), n_in, nan, nan,
                           f"too few guided matches ({len(uv)})", nan)
     view = lifted.image[li] if cfg["view_offsets"] else None
-    before = msac_cost(coarse, l2, l3, camera, lthr) + msac_cost(coarse, uv, X, camera, thr, view)
-    after = msac_cost(pose, l2, l3, camera, lthr) + msac_cost(pose, uv, X, camera, thr, view)
-    n_after = _inliers(pose, uv, X, camera, thr, view)
-    n_before = _inliers(coarse, uv, X, camera, thr, view)
+    c_before, n_before = _support(coarse, uv, X, camera, thr, view)
+    c_after, n_after = _support(pose, uv, X, camera, thr, view)
+    before = msac_cost(coarse, l2, l3, camera, lthr) + c_before
+    after = msac_cost(pose, l2, l3, camera, lthr) + c_after
     offset = view_offset_px(pose, uv, X, lifted.image[li], camera, thr)
     reason = None
     if n_after < int(cfg["min_inliers"]):
