@@ -252,6 +252,8 @@ def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: 
         dR, _ = cv2.Rodrigues(d[:3])
         R, t = dR @ R, t + d[3:6]
         off = off + d[6:].reshape(nv, 2)
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(R))):
+            return init, np.zeros((nv, 2)), vids  # diverged: keep the start
         if np.linalg.norm(d) < 1e-9:
             break
     return Pose(R, t).orthonormalized(), off, vids

@@ -140,3 +140,15 @@ def test_view_offsets_average_out_training_view_errors():
         project(CAM.K, truth, lifted.xyz[:300])[0], lifted.xyz[:300], view, CAM, coarse, 1.5)
     assert np.abs(off).max() < 1e-6 and pose_errors(truth, pose)[0] < 1e-6
     assert vids.tolist() == sorted(set(view.tolist()))
+
+
+def test_degenerate_matches_never_raise():
+    """Every lifted point at one place, keypoints anywhere: no exception, the coarse pose or a
+    finite one comes back."""
+    rng = np.random.default_rng(7)
+    truth, _, uv, desc, lifted = _scene(rng, n=600)
+    flat = dataclasses.replace(lifted, xyz=np.tile(lifted.xyz[:1], (len(lifted), 1)))
+    for cfg in ({"enabled": True}, {"enabled": True, "view_offsets": True}):
+        out = refine_pose(truth, uv, desc, CAM, flat, cfg)
+        pose = out.cam_from_world
+        assert np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))
