@@ -24,6 +24,7 @@ COPY scripts/docker-entrypoint.sh /usr/local/bin/scanloc-entrypoint
 
 ENV SCANLOC_MODELS_DIR=/data/models \
     SCANLOC_DEFAULT_MAP=demo \
+    SCANLOC_KEEP_ALIVE_TIMEOUT_S=5 \
     PORT=8000
 RUN mkdir -p /data/models && chown scanloc:scanloc /data/models
 VOLUME ["/data/models"]

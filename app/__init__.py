@@ -4,7 +4,7 @@
 - errors: HTTP-only errors and the one handler that renders every error as JSON
 - registry: loaded maps, hot-swappable
 - jobs: map-building jobs (SQLite records, background worker)
-- limiter: bounded localization concurrency (503 when the queue is full)
+- limiter: bounded localization concurrency (503 when the queue is full, 504 past the deadline)
 - imaging: upload checks (format by magic bytes, size, pixels) and decoding
 - archive: safe extraction of uploaded scene archives
 - conventions: OpenCV pose -> ARKit / ARCore camera convention

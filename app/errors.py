@@ -79,6 +79,13 @@ class OverloadedError(AppError):
     status = 503
 
 
+class DeadlineExceededError(AppError):
+    """The localization did not finish within ``request_timeout_s`` (queue wait included)."""
+
+    code = "timeout"
+    status = 504
+
+
 class NotReadyError(AppError):
     code = "not_ready"
     status = 503
@@ -113,8 +120,9 @@ def _jsonable(v: object) -> object:
 
 
 _HTTP_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
-               405: "method_not_allowed", 406: "not_acceptable", 413: "payload_too_large",
-               415: "unsupported_media_type", 422: "validation_error", 429: "too_many_requests"}
+               405: "method_not_allowed", 406: "not_acceptable", 408: "request_timeout",
+               413: "payload_too_large", 415: "unsupported_media_type", 422: "validation_error",
+               429: "too_many_requests"}
 
 
 def scanloc_error_response(exc: ScanlocError) -> JSONResponse:

@@ -21,7 +21,7 @@ from app.errors import install_error_handlers
 from app.jobs import JobManager, JobStore
 from app.limiter import ConcurrencyLimiter
 from app.metrics import Metrics
-from app.middleware import BodySizeLimitMiddleware, MetricsMiddleware
+from app.middleware import BodyDeadlineMiddleware, BodySizeLimitMiddleware, MetricsMiddleware
 from app.registry import MapRegistry
 from app.routes import health, jobs, localize, maps
 from app.settings import MiB, Settings
@@ -87,6 +87,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (localize.router, maps.router, jobs.router, health.router):
         app.include_router(r)
     install_error_handlers(app)
+    app.add_middleware(BodyDeadlineMiddleware, deadlines={"/localize": settings.body_timeout_s})
     app.add_middleware(BodySizeLimitMiddleware, limits={
         "/localize": settings.max_image_bytes + MiB, "/maps": settings.max_upload_bytes + MiB})
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: sees every request

@@ -34,6 +34,21 @@ class Settings(BaseSettings):
         default=8192 * MiB, gt=0, description="largest total size of an archive's files")
     max_archive_files: int = Field(default=100_000, gt=0, description="most archive entries")
     log_level: str = Field(default="info", description="level of the 'app' loggers")
+    request_timeout_s: float = Field(
+        default=30.0, gt=0, allow_inf_nan=False,
+        description="deadline of one localization, queue wait included: 504 (code 'timeout') "
+                    "when exceeded; the worker thread cannot be stopped, so its concurrency "
+                    "slot stays taken until the work really ends")
+    body_timeout_s: float = Field(
+        default=30.0, gt=0, allow_inf_nan=False,
+        description="a POST /localize body must arrive within this many seconds of its "
+                    "headers: 408 (code 'request_timeout') and the connection closed otherwise")
+    keep_alive_timeout_s: int = Field(
+        default=5, ge=1,
+        description="idle keep-alive connections are closed after this many seconds; read by "
+                    "scripts/serve.sh and the container entrypoint (uvicorn "
+                    "--timeout-keep-alive), not by the app. uvicorn has no header read "
+                    "timeout: put a reverse proxy in front for slow-header clients")
 
     @field_validator("default_map")
     @classmethod

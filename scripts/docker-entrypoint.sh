@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # Container start: build the demo map when the models volume holds no map yet, then serve.
 # Extra arguments go to uvicorn (e.g. --log-level debug). Run ONE server process per models
-# dir: the job worker and its SQLite records are per process.
+# dir: the job worker and its SQLite records are per process. Idle keep-alive connections close
+# after SCANLOC_KEEP_ALIVE_TIMEOUT_S seconds (default 5; see app/settings.py).
 set -euo pipefail
 models="${SCANLOC_MODELS_DIR:-/data/models}"
 default_map="${SCANLOC_DEFAULT_MAP:-demo}"
 port="${PORT:-8000}"
+keep_alive="${SCANLOC_KEEP_ALIVE_TIMEOUT_S:-5}"
 mkdir -p "$models"
 if ! compgen -G "$models/*/map.json" >/dev/null; then
   echo "scanloc: no map in $models: building the demo map '$default_map' (first start only)" >&2
@@ -15,4 +17,5 @@ if ! compgen -G "$models/*/map.json" >/dev/null; then
   fi
   scanloc build-map "$scene" --out "$models/$default_map" --preset demo
 fi
-exec uvicorn --factory app.main:create_app --host 0.0.0.0 --port "$port" "$@"
+exec uvicorn --factory app.main:create_app --host 0.0.0.0 --port "$port" \
+  --timeout-keep-alive "$keep_alive" "$@"

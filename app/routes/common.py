@@ -48,5 +48,7 @@ _TEXT = {
     404: "unknown map or job", 409: "conflicting state (job in progress, default map)",
     413: "upload too large (bytes or pixels)", 415: "unsupported image or archive format",
     422: "missing or invalid field (details.fields names it)",
+    408: "the request body did not arrive in time (SCANLOC_BODY_TIMEOUT_S)",
     503: "overloaded (Retry-After) or not ready",
+    504: "the localization did not finish in time (SCANLOC_REQUEST_TIMEOUT_S)",
 }

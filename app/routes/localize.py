@@ -76,7 +76,7 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float]
 
 
 @router.post("/localize", response_model=LocalizeResponse, openapi_extra=_IMAGE_ENCODING,
-             responses=error_responses(400, 404, 413, 415, 422, 503))
+             responses=error_responses(400, 404, 408, 413, 415, 422, 503, 504))
 async def localize(
     state: Annotated[AppState, Depends(get_state)],
     image: Annotated[UploadFile, File(description="the query photo, JPEG or PNG")],
@@ -89,7 +89,9 @@ async def localize(
     and a ``reason``. The pose is ``cam_from_world`` (x_cam = R x_world + t) with OpenCV camera
     axes; ``arkit_world_from_camera`` gives the same pose in the ARKit/ARCore convention.
     The photo is decoded as displayed (a JPEG's EXIF orientation is applied), and the
-    intrinsics, width and height refer to that image."""
+    intrinsics, width and height refer to that image. The upload must arrive within
+    ``SCANLOC_BODY_TIMEOUT_S`` (408) and the localization, queue wait included, finish within
+    ``SCANLOC_REQUEST_TIMEOUT_S`` (504)."""
     limit = state.settings.max_image_bytes
     data = await image.read(limit + 1)
     if len(data) > limit:
@@ -125,7 +127,7 @@ async def localize(
         timings["total"] = (time.perf_counter() - t0) * 1e3
         return res
 
-    res = await state.limiter.run(work)
+    res = await state.limiter.run(work, timeout=state.settings.request_timeout_s)
     out = _response(m, res, timings)
     state.metrics.localizations.labels("success" if out.success else "failure").inc()
     state.metrics.observe_stages(timings)

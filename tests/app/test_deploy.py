@@ -60,7 +60,11 @@ def test_entrypoint_builds_no_map_when_one_exists(tmp_path: Path, models: Path) 
     out = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh"), "--log-level",
                           "debug"], env=env, capture_output=True, text=True, check=True).stdout
     assert out.strip() == ("uvicorn --factory app.main:create_app --host 0.0.0.0 --port 8123 "
-                           "--log-level debug")
+                           "--timeout-keep-alive 5 --log-level debug")
+    env_ka = env | {"SCANLOC_KEEP_ALIVE_TIMEOUT_S": "9"}
+    out = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env_ka,
+                         capture_output=True, text=True, check=True).stdout
+    assert "--timeout-keep-alive 9" in out
     empty = tmp_path / "empty"
     env["SCANLOC_MODELS_DIR"] = str(empty)
     lines = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
