@@ -230,7 +230,7 @@ class JobManager:
                        work_dir=work, progress=progress)
             m = self.registry.load(req.map_id)
             shutil.rmtree(work, ignore_errors=True)
-        except Exception as e:  # noqa: BLE001 - a failed build is a failed job, never a crash
+        except Exception as e:  # a failed build is a failed job, never a crash
             msg = e.message if isinstance(e, ScanlocError) else f"internal error: {e!r}"
             log.error("job %s (map %r) failed: %s", job_id, req.map_id, msg,
                       exc_info=None if isinstance(e, ScanlocError) else e)

@@ -44,7 +44,7 @@ class MetricsMiddleware:
 
         try:
             await self.app(scope, receive, send_wrapper)
-        except Exception as exc:  # noqa: BLE001 - last line of defence: JSON 500, logged
+        except Exception as exc:  # last line of defence: JSON 500, logged
             log.error("unhandled error on %s %s", scope.get("method"), scope.get("path"),
                       exc_info=exc)
             if started:

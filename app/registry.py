@@ -48,7 +48,7 @@ class MapRegistry:
                 continue
             try:
                 m = self.load(d.name)
-            except Exception as e:  # noqa: BLE001 - one bad map must not stop the service
+            except Exception as e:  # one bad map must not stop the service
                 reason = getattr(e, "message", None) or f"{type(e).__name__}: {e}"
                 with self._lock:  # GET /maps shows it: no server paths there, only in the log
                     self._failed[d.name] = self._public_reason(reason, d)

@@ -82,7 +82,7 @@ def main() -> int:
         cells = " ".join(
             f"{st[k]['p50']:8.1f}/{st[k]['p95']:<8.1f}" if k in st else f"{'-':>17}"
             for k in (*STAGES, "latency_ms"))
-        print(f"{mid:<20} {str(r['preset']):<7} {s['localized_fraction'] * 100:5.1f} "
+        print(f"{mid:<20} {r['preset']!s:<7} {s['localized_fraction'] * 100:5.1f} "
               f"{s['median_position_m'] * 100:7.2f} {s['median_rotation_deg']:7.3f} "
               f"{s['within_5cm_5deg'] * 100:6.1f} {cells}")
     print(f"wrote {a.out}")

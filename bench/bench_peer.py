@@ -50,7 +50,7 @@ def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
     def pct(v: np.ndarray, q: float) -> float:
         return float(np.percentile(v, q, method="inverted_cdf"))
 
-    out = {"queries": int(len(pos)), "localized": float(np.mean(np.isfinite(pos))),
+    out = {"queries": len(pos), "localized": float(np.mean(np.isfinite(pos))),
            "median_position_cm": pct(pos, 50) * 100, "median_rotation_deg": pct(rot, 50)}
     for q in (25, 75, 90):
         out[f"p{q}_position_cm"] = pct(pos, q) * 100
@@ -135,7 +135,7 @@ def main() -> int:
     if a.seeds < 1 or a.every < 1:
         sys.exit("--seeds and --every must be at least 1")
     variants = json.loads(a.variants) if a.variants else DEFAULT_VARIANTS
-    scene, images = scene_images(a)
+    _scene, images = scene_images(a)
     if a.split != "query" and not a.no_peer:
         sys.exit("the peer localizes the query split only: use --split query or --no-peer")
     refs = references_of(images)

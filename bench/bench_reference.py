@@ -67,7 +67,7 @@ def main() -> int:
         bins.append({"depth_m": [lo, hi], "n": int(s.sum()),
                      "mean_signed_px": d_all[s].mean(axis=0).tolist() if s.any() else None})
     summary = {
-        "images": len(images), "localized": len(ok), "inliers": int(len(d_all)),
+        "images": len(images), "localized": len(ok), "inliers": len(d_all),
         "mean_signed_reference_px": d_all.mean(axis=0).tolist(),
         "median_residual_reference_px": float(np.median([p["median_residual_reference_px"]
                                                          for p in ok])),

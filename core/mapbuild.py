@@ -212,11 +212,11 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
         "preset": preset, "config": cfg, "created_at": time.time(),
         "scene": {"path": str(Path(scene_dir).resolve()), "n_train_images": len(train),
                   "n_points": n_points},
-        "stats": {"n_keypoints3d": int(len(kp_xyz)), "n_positives": int(len(pos_kp3d)),
-                  "n_negatives": int(len(neg_pos)), "stage_seconds": times,
-                  "n_lifted": int(len(lifted_db)) if lifted_db is not None else 0},
+        "stats": {"n_keypoints3d": len(kp_xyz), "n_positives": len(pos_kp3d),
+                  "n_negatives": len(neg_pos), "stage_seconds": times,
+                  "n_lifted": len(lifted_db) if lifted_db is not None else 0},
     }
     version = save_map(out_dir, meta, kp_xyz, desc3d, matcher, cand, lifted_db)
     say("done", 1.0)
-    return BuildReport(out_dir, version, n_points, int(len(kp_xyz)), len(train),
-                       int(len(pos_kp3d)), int(len(neg_pos)), time.perf_counter() - t_all, times)
+    return BuildReport(out_dir, version, n_points, len(kp_xyz), len(train),
+                       len(pos_kp3d), len(neg_pos), time.perf_counter() - t_all, times)

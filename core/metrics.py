@@ -49,7 +49,7 @@ def summarize(pos: Sequence[float], rot: Sequence[float], latencies_ms: Sequence
     p, r = np.asarray(pos, float), np.asarray(rot, float)
     lat = np.asarray(latencies_ms, float)
     out: dict[str, Any] = {
-        "queries": int(len(p)),
+        "queries": len(p),
         "localized_fraction": float(np.mean(localized)) if len(p) else 0.0,
         "median_position_m": _pct(p, 50), "median_rotation_deg": _pct(r, 50),
         "position_m": {f"p{q}": _pct(p, q) for q in (25, 50, 75, 90)},

@@ -86,7 +86,7 @@ def _sample_photos() -> list[np.ndarray]:
     spec = importlib.util.find_spec("sklearn")
     if spec is None or not spec.submodule_search_locations:
         raise InvalidInputError("scikit-learn is required for the synthetic textures")
-    folder = Path(list(spec.submodule_search_locations)[0]) / "datasets" / "images"
+    folder = Path(next(iter(spec.submodule_search_locations))) / "datasets" / "images"
     out = []
     for name in ("china.jpg", "flower.jpg"):
         img = cv2.imread(str(folder / name), cv2.IMREAD_COLOR)

@@ -160,7 +160,7 @@ class LiftedFeatures:
     view_axis: np.ndarray
 
     def __len__(self) -> int:
-        return int(len(self.xyz))
+        return len(self.xyz)
 
     @cached_property
     def inverse_norms(self) -> np.ndarray:

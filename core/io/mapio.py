@@ -82,7 +82,7 @@ class Map:
 
     @property
     def n_keypoints(self) -> int:
-        return int(len(self.xyz))
+        return len(self.xyz)
 
 
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:

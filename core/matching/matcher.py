@@ -73,7 +73,7 @@ class DescriptorMatcher:
         i2, i3 = self.coarse.product_positive(desc2d, desc3d)
         p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=0.5)
         keep = p > 0.5
-        return i2[keep], i3[keep], p[keep], int(len(i2))
+        return i2[keep], i3[keep], p[keep], len(i2)
 
     def match_candidates(self, desc2d: np.ndarray, desc3d: np.ndarray, i2: np.ndarray,
                          i3: np.ndarray, use_coarse: bool = True
@@ -82,7 +82,7 @@ class DescriptorMatcher:
         if use_coarse and len(i2):
             c = self.coarse.predict_pairs(desc2d, desc3d, i2, i3) > 0.5
             i2, i3 = i2[c], i3[c]
-        n_coarse = int(len(i2))
+        n_coarse = len(i2)
         p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=0.5)
         keep = p > 0.5
         return i2[keep], i3[keep], p[keep], n_coarse
@@ -190,8 +190,8 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     fine = forest(best_f["n_trees"], best_f["max_splits"], best_f["positive_weight"]
                   ).fit(X[fit], y[fit])
     report = {
-        "n_rows": int(len(X)), "n_positive": int(y.sum()), "n_fit_rows": int(len(fit)),
-        "grid_rows": int(len(g)), "coarse_grid": results_c, "fine_grid": results_f,
+        "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),
+        "grid_rows": len(g), "coarse_grid": results_c, "fine_grid": results_f,
         "coarse": best_c, "fine": best_f, "train_seconds": time.perf_counter() - t0,
     }
     say("matcher: done", 1.0)

@@ -121,7 +121,7 @@ def pair_one_to_one(proj: np.ndarray, kp2d: np.ndarray, alpha: float
         e = np.zeros(0, np.int64)
         return e, e, np.zeros(0)
     d_p, nn_p = cKDTree(kp2d).query(proj, k=1, distance_upper_bound=alpha)
-    d_k, nn_k = cKDTree(proj).query(kp2d, k=1, distance_upper_bound=alpha)
+    _d_k, nn_k = cKDTree(proj).query(kp2d, k=1, distance_upper_bound=alpha)
     i_p = np.flatnonzero(np.isfinite(d_p) & (d_p < alpha))
     i_k = nn_p[i_p]
     mutual = nn_k[i_k] == i_p

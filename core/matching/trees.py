@@ -36,11 +36,11 @@ class TreeEnsemble:
 
     @property
     def n_trees(self) -> int:
-        return int(len(self.roots))
+        return len(self.roots)
 
     @property
     def n_nodes(self) -> int:
-        return int(len(self.left))
+        return len(self.left)
 
     @classmethod
     def from_sklearn(cls, estimators: Sequence[object], n_features: int) -> TreeEnsemble:

@@ -134,7 +134,8 @@ def assert_error(r: httpx.Response, status: int, code: str | None = None) -> dic
     assert set(body) == {"error"}, body
     err = body["error"]
     assert set(err) == {"code", "message", "details"}, err
-    assert isinstance(err["message"], str) and err["message"]
+    assert isinstance(err["message"], str)
+    assert err["message"]
     assert isinstance(err["details"], dict)
     if code is not None:
         assert err["code"] == code, err

@@ -58,11 +58,14 @@ async def test_maps_listing_and_details(models: Path) -> None:
         r = await c.get("/maps", headers=ADMIN)
         assert r.status_code == 200
         body = r.json()
-        assert body["default_map"] == "demo" and body["failed"] == []
+        assert body["default_map"] == "demo"
+        assert body["failed"] == []
         (info,) = body["maps"]
         m = app.state.scanloc.registry.get("demo")
-        assert info["id"] == "demo" and info["version"] == m.version
-        assert info["preset"] == "fast" and info["default"] is True
+        assert info["id"] == "demo"
+        assert info["version"] == m.version
+        assert info["preset"] == "fast"
+        assert info["default"] is True
         assert info["n_keypoints3d"] == m.n_keypoints > 0
         assert info["created_at"].endswith("Z")
         assert info["stats"]["n_train_images"] == 16
@@ -79,11 +82,13 @@ async def test_delete_maps(models: Path, demo: Demo) -> None:
         assert_error(await c.delete("/maps/nope", headers=ADMIN), 404, "map_not_found")
         assert_error(await c.delete("/maps/demo", headers=ADMIN), 409, "default_map")
         r = await c.delete("/maps/other", headers=ADMIN)
-        assert r.status_code == 204 and r.content == b""
+        assert r.status_code == 204
+        assert r.content == b""
         assert not (models / "other").exists()
         assert_error(await c.get("/maps/other", headers=ADMIN), 404)
         r = await c.delete("/maps/demo", params={"force": "true"}, headers=ADMIN)
-        assert r.status_code == 204 and not (models / "demo").exists()
+        assert r.status_code == 204
+        assert not (models / "demo").exists()
         assert_error(await c.get("/readyz"), 503, "not_ready")
         q = demo.queries[0]
         assert_error(await c.post("/localize", files=image_file(q.data), data=q.form()), 404)
@@ -102,25 +107,32 @@ async def test_build_job_hot_swaps_the_served_map(models: Path, demo: Demo) -> N
         assert r.status_code == 202, r.text
         job = r.json()
         assert r.headers["location"] == f"/jobs/{job['id']}"
-        assert job["state"] in ("queued", "running") and job["map_id"] == "demo"
-        assert job["source"] == "upload" and job["progress"]["fraction"] < 1.0
+        assert job["state"] in ("queued", "running")
+        assert job["map_id"] == "demo"
+        assert job["source"] == "upload"
+        assert job["progress"]["fraction"] < 1.0
         # a second job for the same map while this one is active is refused
         r2 = await c.post("/maps", headers=ADMIN, data={"map_id": "demo"},
                           files={"archive": ("s.tgz", targz(demo.scene), "application/gzip")})
         assert_error(r2, 409, "job_in_progress")
         # the old map keeps serving during the build
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
-        assert r.status_code == 200 and r.json()["map_version"] == old_version
+        assert r.status_code == 200
+        assert r.json()["map_version"] == old_version
         done = await wait_job(c, job["id"])
         assert done["state"] == "succeeded", done
         assert done["progress"] == {"stage": "done", "fraction": 1.0}
-        assert done["started_at"] and done["finished_at"] and done["error"] is None
+        assert done["started_at"]
+        assert done["finished_at"]
+        assert done["error"] is None
         new_version = done["map_version"]
-        assert new_version and new_version != old_version
+        assert new_version
+        assert new_version != old_version
         info = (await c.get("/maps/demo", headers=ADMIN)).json()
         assert info["version"] == new_version
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
-        assert r.status_code == 200 and r.json()["map_version"] == new_version
+        assert r.status_code == 200
+        assert r.json()["map_version"] == new_version
         metrics = (await c.get("/metrics")).text
         assert 'scanloc_jobs{state="succeeded"} 1.0' in metrics
     assert not (models / ".uploads").exists() or not any((models / ".uploads").iterdir())
@@ -143,10 +155,12 @@ async def test_failed_job_leaves_the_old_map_served(models: Path, demo: Demo,
         assert r.json()["source"] == "scene_path"
         done = await wait_job(c, r.json()["id"])
         assert done["state"] == "failed"
-        assert "cloud" in done["error"] and done["finished_at"]
+        assert "cloud" in done["error"]
+        assert done["finished_at"]
         assert (await c.get("/maps/demo", headers=ADMIN)).json()["version"] == old_version
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
-        assert r.status_code == 200 and r.json()["map_version"] == old_version
+        assert r.status_code == 200
+        assert r.json()["map_version"] == old_version
         assert r.json()["success"] is True
     assert {p.name: p.read_bytes() for p in (models / "demo").iterdir()} == before
 
@@ -220,13 +234,17 @@ async def test_jobs_survive_restart_and_interrupted_ones_fail(models: Path,
     store.close()
     async with serve(models) as (_, c):
         j = (await c.get(f"/jobs/{running.id}", headers=ADMIN)).json()
-        assert j["state"] == "failed" and j["error"] == "interrupted by restart"
-        assert j["progress"]["stage"] == "features3d" and j["started_at"]
+        assert j["state"] == "failed"
+        assert j["error"] == "interrupted by restart"
+        assert j["progress"]["stage"] == "features3d"
+        assert j["started_at"]
         j = (await c.get(f"/jobs/{queued.id}", headers=ADMIN)).json()
-        assert j["state"] == "failed" and j["error"].startswith("interrupted by restart")
+        assert j["state"] == "failed"
+        assert j["error"].startswith("interrupted by restart")
         assert j["preset"] == "paper"
         j = (await c.get(f"/jobs/{done.id}", headers=ADMIN)).json()
-        assert j["state"] == "succeeded" and j["map_version"] == "v1"
+        assert j["state"] == "succeeded"
+        assert j["map_version"] == "v1"
 
 
 def test_corrupt_job_database_is_moved_aside(tmp_path: Path) -> None:
@@ -248,7 +266,8 @@ async def test_scene_path_with_a_nul_byte_is_400(models: Path, tmp_path: Path) -
                    {"data": {"map_id": "x", "scene_path": "o\x00k"}}):
             r = await c.post("/maps", headers=ADMIN, **kw)  # type: ignore[arg-type]
             err = assert_error(r, 400, "invalid_input")
-            assert err["details"]["field"] == "scene_path" and "NUL" in err["message"]
+            assert err["details"]["field"] == "scene_path"
+            assert "NUL" in err["message"]
     assert not (models / "x").exists()
 
 
@@ -262,7 +281,8 @@ async def test_min_probability_below_one_half_is_refused(models: Path, demo: Dem
         r = await c.post("/maps", headers=ADMIN, json={
             "map_id": "x", "scene_path": "ok", "config": {"localize": {"min_probability": 0.3}}})
         err = assert_error(r, 400, "invalid_input")
-        assert "min_probability" in err["message"] and "0.5" in err["message"]
+        assert "min_probability" in err["message"]
+        assert "0.5" in err["message"]
         assert err["details"]["field"] == "config.localize.min_probability"
     assert not (models / "x").exists()
 

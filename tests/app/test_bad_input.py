@@ -66,7 +66,8 @@ async def test_corrupt_png_body_is_400(models: Path, demo: Demo) -> None:
     # bytes 100..4000 lie inside the first IDAT chunk: the chunk walk still reaches IEND, but
     # the zeroed zlib stream is invalid (a stored block whose LEN/NLEN do not match) and the
     # chunk CRC is wrong, so libpng cannot decode it at all (no partial image)
-    assert data[37:41] == b"IDAT" and 41 + struct.unpack(">I", data[33:37])[0] >= 4000
+    assert data[37:41] == b"IDAT"
+    assert 41 + struct.unpack(">I", data[33:37])[0] >= 4000
     data[100:4000] = b"\x00" * 3900
     async with serve(models) as (_, c):
         r = await c.post("/localize", files=image_file(bytes(data)), data=q.form())
@@ -94,7 +95,8 @@ async def test_size_limits(models: Path, demo: Demo) -> None:
     async with serve(models, max_image_pixels=q.width * q.height - 1) as (_, c):
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
         err = assert_error(r, 413, "payload_too_large")
-        assert err["details"]["width"] == q.width and err["details"]["height"] == q.height
+        assert err["details"]["width"] == q.width
+        assert err["details"]["height"] == q.height
 
 
 @pytest.mark.parametrize("field", ["fx", "fy", "cx", "cy"])
@@ -153,7 +155,8 @@ async def test_principal_point_outside_the_image(models: Path, demo: Demo) -> No
         for field, value in (("cx", q.width + 10.0), ("cy", -3.0)):
             r = await c.post("/localize", files=image_file(q.data), data=q.form(**{field: value}))
             err = assert_error(r, 422, "invalid_field")
-            assert err["details"]["field"] == field and "outside" in err["message"]
+            assert err["details"]["field"] == field
+            assert "outside" in err["message"]
 
 
 async def test_exif_rotated_photo_names_the_orientation(models: Path, demo: Demo,
@@ -218,7 +221,7 @@ def test_png_bomb_is_valid_png() -> None:
     assert np.prod([info.width, info.height]) == 35
 
 
-@pytest.mark.parametrize("w,h", [(1024, 1), (2050, 2), (1, 1024)])
+@pytest.mark.parametrize(("w", "h"), [(1024, 1), (2050, 2), (1, 1024)])
 async def test_extreme_aspect_ratio_is_400_not_500(models: Path, w: int, h: int) -> None:
     """Issue 12: downscaling to the fast preset's 512 px gave a 0-px side and cv2.resize
     raised (500); the error now says why."""
@@ -228,7 +231,8 @@ async def test_extreme_aspect_ratio_is_400_not_500(models: Path, w: int, h: int)
     async with serve(models) as (_, c):
         r = await c.post("/localize", files=image_file(png), data=form)
     err = assert_error(r, 400, "invalid_input")
-    assert "aspect ratio" in err["message"] and "rounds to 0" in err["message"]
+    assert "aspect ratio" in err["message"]
+    assert "rounds to 0" in err["message"]
     assert err["details"]["field"] == "image"
     assert (err["details"]["width"], err["details"]["height"]) == (w, h)
 

@@ -81,13 +81,17 @@ def test_localize_form_fields_declare_their_constraints(doc: dict[str, Any]) -> 
     props = body["properties"]
     assert set(body["required"]) == {"image", "fx", "fy", "cx", "cy"}
     for name in ("fx", "fy"):
-        assert props[name]["type"] == "number" and props[name]["exclusiveMinimum"] == 0
+        assert props[name]["type"] == "number"
+        assert props[name]["exclusiveMinimum"] == 0
     for name in ("cx", "cy"):
-        assert props[name]["type"] == "number" and props[name]["minimum"] == -0.5
+        assert props[name]["type"] == "number"
+        assert props[name]["minimum"] == -0.5
     for name in ("width", "height"):  # a form part is never null: no {"type": "null"} branch
-        assert props[name]["type"] == "integer" and props[name]["exclusiveMinimum"] == 0
+        assert props[name]["type"] == "integer"
+        assert props[name]["exclusiveMinimum"] == 0
         assert "anyOf" not in props[name]
-    assert props["map_id"]["type"] == "string" and "anyOf" not in props["map_id"]
+    assert props["map_id"]["type"] == "string"
+    assert "anyOf" not in props["map_id"]
     encoding = _operation(doc, "post", "/localize")["requestBody"]["content"][
         "multipart/form-data"]["encoding"]
     assert encoding["image"]["contentType"] == "image/jpeg, image/png"
@@ -132,7 +136,8 @@ def test_job_id_pattern_and_links(doc: dict[str, Any]) -> None:
     links = [link for item in doc["paths"].values() for m, op in item.items()
              if m in HTTP_METHODS for r in op["responses"].values()
              for link in r.get("links", {}).values()]
-    assert links and all(link["operationId"] in op_ids for link in links)
+    assert links
+    assert all(link["operationId"] in op_ids for link in links)
     job_link = _operation(doc, "post", "/maps")["responses"]["202"]["links"]["GetJob"]
     assert job_link["parameters"] == {"job_id": "$response.body#/id"}
 

@@ -37,7 +37,9 @@ def test_dockerfile_copies_existing_files_and_runs_as_non_root() -> None:
             assert src.split("/")[0] not in ignored, f".dockerignore drops {src}"
     assert re.search(r"^FROM python:3\.11-slim", text, re.M)
     assert re.search(r"^USER (?!root)\S+", text, re.M)
-    assert "VOLUME" in text and "HEALTHCHECK" in text and "/healthz" in text
+    assert "VOLUME" in text
+    assert "HEALTHCHECK" in text
+    assert "/healthz" in text
     assert "curl" not in text.split("HEALTHCHECK", 1)[1]
 
 
@@ -95,7 +97,8 @@ def test_serve_script_end_to_end(models: Path, demo: Demo, tmp_path: Path) -> No
             line = proc.stdout.readline()
             assert line or proc.poll() is None, "serve.sh exited early"
         args = shlex.split(line)
-        assert args[0] == "curl" and args[-1] == f"http://localhost:{port}/localize"
+        assert args[0] == "curl"
+        assert args[-1] == f"http://localhost:{port}/localize"
         base = f"http://127.0.0.1:{port}"
         with httpx.Client(timeout=60) as c:
             deadline = time.monotonic() + 60

@@ -38,24 +38,30 @@ def test_one_job_at_a_time_progress_failure_and_restart(tmp_path: Path) -> None:
     b = mgr.submit(BuildRequest("b", "fast", None, tmp_path, "scene_path"))
     wait_for(lambda: store.get(a.id).stage == "features3d: detecting")
     ja = store.get(a.id)
-    assert ja.state == "running" and ja.fraction == pytest.approx(0.4) and ja.started_at
-    assert store.get(b.id).state == "queued" and started == ["a"]
+    assert ja.state == "running"
+    assert ja.fraction == pytest.approx(0.4)
+    assert ja.started_at
+    assert store.get(b.id).state == "queued"
+    assert started == ["a"]
     with pytest.raises(ConflictError):
         mgr.submit(BuildRequest("a", "fast", None, tmp_path, "upload"))
     assert store.counts() == {"running": 1, "queued": 1}
     assert mgr.stop(timeout=0.05) is False  # 'a' is still building; 'b' is dropped
     release.set()
     wait_for(lambda: store.get(a.id).state == "failed")
-    assert store.get(a.id).error == "fake failure" and store.get(a.id).finished_at
+    assert store.get(a.id).error == "fake failure"
+    assert store.get(a.id).finished_at
     time.sleep(0.1)
-    assert started == ["a"] and store.get(b.id).state == "queued"
+    assert started == ["a"]
+    assert store.get(b.id).state == "queued"
     store.close()
 
     store2 = JobStore(tmp_path / ".jobs.sqlite3")  # the next process
     mgr2 = JobManager(store2, MapRegistry(tmp_path), build=build)
     mgr2.start()
     jb = store2.get(b.id)
-    assert jb.state == "failed" and jb.error == "interrupted by restart (before it started)"
+    assert jb.state == "failed"
+    assert jb.error == "interrupted by restart (before it started)"
     assert store2.get(a.id).error == "fake failure"  # finished jobs are left alone
     assert mgr2.stop() is True
     store2.close()

@@ -34,14 +34,17 @@ async def test_localize_demo_queries_close_to_ground_truth(models: Path, demo: D
             assert body["map_id"] == "demo"
             assert set(body["timings_ms"]) == STAGES
             if not body["success"]:
-                assert body["reason"] and body["camera_center"] is None
+                assert body["reason"]
+                assert body["camera_center"] is None
                 continue
             localized.append(q.path.name)
             assert body["map_version"] == app.state.scanloc.registry.get("demo").version
             err = np.linalg.norm(np.array(body["camera_center"]) - q.center)
             assert err < 0.05, f"{q.path.name}: camera centre {err:.3f} m from ground truth"
-            assert body["num_inliers"] >= 12 and body["num_matches"] >= body["num_inliers"]
-            assert 0.0 < body["confidence"] <= 1.0 and body["reason"] is None
+            assert body["num_inliers"] >= 12
+            assert body["num_matches"] >= body["num_inliers"]
+            assert 0.0 < body["confidence"] <= 1.0
+            assert body["reason"] is None
             assert body["timings_ms"]["total"] >= body["timings_ms"]["matcher"] > 0
             pose = Pose.from_Rt(body["cam_from_world"]["rotation"],
                                 body["cam_from_world"]["translation"])
@@ -52,7 +55,8 @@ async def test_localize_demo_queries_close_to_ground_truth(models: Path, demo: D
             np.testing.assert_allclose(back.R, pose.R, atol=1e-9)
             np.testing.assert_allclose(back.t, pose.t, atol=1e-9)
             refined.append(body["refined"])
-    assert demo.queries[0].path.name in localized and len(localized) >= 2, localized
+    assert demo.queries[0].path.name in localized, localized
+    assert len(localized) >= 2, localized
     assert any(refined), "the demo map refines (guided refinement on in its preset)"
 
 
@@ -79,9 +83,11 @@ async def test_uniform_grey_image_is_200_with_success_false(models: Path, demo: 
     body = r.json()
     assert body["success"] is False
     assert body["reason"]
-    assert body["cam_from_world"] is None and body["camera_center"] is None
+    assert body["cam_from_world"] is None
+    assert body["camera_center"] is None
     assert body["arkit_world_from_camera"] is None
-    assert body["confidence"] == 0.0 and body["num_inliers"] == 0
+    assert body["confidence"] == 0.0
+    assert body["num_inliers"] == 0
     assert set(body["timings_ms"]) == STAGES
 
 

@@ -31,9 +31,11 @@ async def test_corrupt_map_is_skipped_at_startup(models: Path, demo: Demo,
     with caplog.at_level(logging.INFO, logger="app"):
         async with serve(models) as (_, c):
             r = await c.get("/readyz")
-            assert r.status_code == 200 and r.json()["maps_loaded"] == 1
+            assert r.status_code == 200
+            assert r.json()["maps_loaded"] == 1
             r = await c.post("/localize", files=image_file(q.data), data=q.form())
-            assert r.status_code == 200 and r.json()["success"] is True
+            assert r.status_code == 200
+            assert r.json()["success"] is True
             r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id="broken"))
             assert_error(r, 404, "map_not_found")
             listing = (await c.get("/maps", headers=ADMIN)).json()
@@ -55,14 +57,16 @@ def test_registry_swap_and_remove(models: Path) -> None:
     old = reg.get("demo")
     new = dataclasses.replace(old, version="v2")
     assert reg.put(new) is old
-    assert reg.get("demo") is new and old.version != "v2"  # holders of `old` keep it intact
+    assert reg.get("demo") is new
+    assert old.version != "v2"
     assert reg.remove("demo") is new
     with pytest.raises(MapNotFoundError):
         reg.get("demo")
     assert (models / "demo").is_dir()  # remove() only stops serving; delete() removes files
     reg.put(old)
     reg.delete("demo")
-    assert not (models / "demo").exists() and "demo" not in reg
+    assert not (models / "demo").exists()
+    assert "demo" not in reg
     assert not [p for p in models.iterdir() if p.name.startswith(".demo")]
 
 
@@ -70,7 +74,8 @@ def test_map_dir_name_wins_over_map_json_id(models: Path) -> None:
     shutil.copytree(models / "demo", models / "copy")
     reg = MapRegistry(models)
     reg.load_all()
-    assert reg.get("copy").map_id == "copy" and reg.get("demo").map_id == "demo"
+    assert reg.get("copy").map_id == "copy"
+    assert reg.get("demo").map_id == "demo"
 
 
 async def test_failed_reasons_name_no_server_paths(models: Path,
@@ -88,8 +93,10 @@ async def test_failed_reasons_name_no_server_paths(models: Path,
     assert set(failed) == {"not-a-map", "bad-json", "no-npz"}, failed
     root = str(models.resolve())
     for map_id, reason in failed.items():
-        assert root not in reason and str(models) not in reason, reason
-        assert "/tmp" not in reason and map_id in reason, reason
+        assert root not in reason, reason
+        assert str(models) not in reason, reason
+        assert "/tmp" not in reason, reason
+        assert map_id in reason, reason
     assert "map.json missing" in failed["not-a-map"]
     assert "not valid JSON" in failed["bad-json"]
     assert "matcher.npz is missing" in failed["no-npz"]

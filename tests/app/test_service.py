@@ -27,13 +27,19 @@ def test_settings_from_environment(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
     monkeypatch.setenv("SCANLOC_API_KEY", "")
     monkeypatch.setenv("SCANLOC_LOG_LEVEL", "debug")
     s = Settings()
-    assert s.models_dir == tmp_path and s.max_queue == 7 and s.api_key is None
-    assert s.log_level == "DEBUG" and s.default_map == "demo" and s.scene_root is None
-    assert s.max_image_bytes == 10 * 1024 * 1024 and s.max_image_pixels == 4096 * 4096
+    assert s.models_dir == tmp_path
+    assert s.max_queue == 7
+    assert s.api_key is None
+    assert s.log_level == "DEBUG"
+    assert s.default_map == "demo"
+    assert s.scene_root is None
+    assert s.max_image_bytes == 10 * 1024 * 1024
+    assert s.max_image_pixels == 4096 * 4096
     assert (s.max_concurrency, s.job_workers) == (2, 1)
     monkeypatch.setenv("SCANLOC_API_KEY", "s3cr3t-value")
     key = Settings().api_key
-    assert key is not None and key.get_secret_value() == "s3cr3t-value"
+    assert key is not None
+    assert key.get_secret_value() == "s3cr3t-value"
     assert "s3cr3t" not in repr(Settings())
     for name, bad in (("DEFAULT_MAP", "../x"), ("DEFAULT_MAP", "demo\n"),  # issue 12: fullmatch
                       ("MAX_CONCURRENCY", "0"), ("LOG_LEVEL", "loud")):
@@ -58,7 +64,8 @@ async def test_health_and_state(models: Path) -> None:
         assert (await c.get("/readyz")).json() == {"status": "ready", "default_map": "demo",
                                                    "maps_loaded": 1}
         st = app.state.scanloc
-        assert st.registry.models_dir == models and st.limiter.max_concurrency == 2
+        assert st.registry.models_dir == models
+        assert st.limiter.max_concurrency == 2
 
 
 @pytest.mark.anyio
@@ -126,4 +133,5 @@ async def test_get_state_dependency_can_be_overridden(models: Path, demo: Demo) 
         app.dependency_overrides[get_state] = lambda: custom
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
     assert r.status_code == 200
-    assert r.json()["reason"] == "fake localizer" and r.json()["num_keypoints"] == 7
+    assert r.json()["reason"] == "fake localizer"
+    assert r.json()["num_keypoints"] == 7

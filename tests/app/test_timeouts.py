@@ -44,7 +44,8 @@ async def test_slow_localization_is_504_and_keeps_its_slot_until_it_ends(
         assert err["details"] == {"timeout_s": 0.3}
         assert not ended.is_set()
         # the abandoned work still runs: it keeps the only slot, so the next one is refused
-        assert st.limiter.running == 1 and st.limiter.waiting == 0
+        assert st.limiter.running == 1
+        assert st.limiter.waiting == 0
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
         assert_error(r, 503, "overloaded")
         release.set()
@@ -55,7 +56,8 @@ async def test_slow_localization_is_504_and_keeps_its_slot_until_it_ends(
         st.localize = lambda m, image, camera: _fake_result()
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
         assert r.status_code == 200, r.text
-        assert st.limiter.running == 0 and st.limiter.waiting == 0
+        assert st.limiter.running == 0
+        assert st.limiter.waiting == 0
 
 
 async def test_the_deadline_includes_the_queue_wait(models: Path, demo: Demo) -> None:
@@ -83,7 +85,8 @@ async def test_the_deadline_includes_the_queue_wait(models: Path, demo: Demo) ->
         # one ran past its deadline, the other timed out waiting for the slot
         assert [a.status_code for a in answers] == [504, 504]
         assert calls == [1]
-        assert st.limiter.running == 1 and st.limiter.waiting == 0  # the running one
+        assert st.limiter.running == 1
+        assert st.limiter.waiting == 0
         release.set()
         with anyio.fail_after(10):
             while st.limiter.running or st.limiter.waiting:
@@ -128,5 +131,5 @@ def test_timeout_settings_from_the_environment(monkeypatch: pytest.MonkeyPatch) 
     assert (s.request_timeout_s, s.body_timeout_s, s.keep_alive_timeout_s) == (2.5, 4.0, 7)
     for bad in ("0", "-1", "nan"):
         monkeypatch.setenv("SCANLOC_REQUEST_TIMEOUT_S", bad)
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="request_timeout_s"):
             Settings()

@@ -33,12 +33,13 @@ def builds(monkeypatch: pytest.MonkeyPatch) -> list[dict[str, Any]]:
 def one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
     err = capsys.readouterr().err
     lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("scanloc: error: "), err
+    assert len(lines) == 1, err
+    assert lines[0].startswith("scanloc: error: "), err
     assert "Traceback" not in err
     return lines[0]
 
 
-@pytest.mark.parametrize("config, says", [
+@pytest.mark.parametrize(("config", "says"), [
     ("{not json", "not valid JSON"),
     ('{"pose": {"threshold_px": 6}', "not valid JSON"),
     ("[1, 2]", "JSON object"),
@@ -73,7 +74,8 @@ def test_build_map_defaults_to_the_fast_preset(tmp_path: Path,
     assert builds[0]["overrides"] == {"pose": {"threshold_px": 6}}
     assert cli.main(["build-map", str(tmp_path), "--out", str(tmp_path / "m"),
                      "--preset", "paper"]) == 0
-    assert builds[1]["preset"] == "paper" and builds[1]["overrides"] is None
+    assert builds[1]["preset"] == "paper"
+    assert builds[1]["overrides"] is None
 
 
 def test_build_map_preset_choices_are_the_presets(capsys: pytest.CaptureFixture[str]) -> None:

@@ -67,7 +67,8 @@ def test_paper_mode_exhaustive_matching_localizes(small_map):
     assert res.success
     assert res.num_scored_pairs > 0
     dp, dr = pose_errors(im.cam_from_world, res.cam_from_world)
-    assert dp < 0.05 and dr < 1.0
+    assert dp < 0.05
+    assert dr < 1.0
 
 
 @pytest.mark.parametrize("max_side", [0, 480])
@@ -78,7 +79,9 @@ def test_inlier_pixels_are_in_the_input_image(small_map, max_side):
     im = read_scene(scene).split("query")[0]
     res = localize_image(load_map(map_dir), load_image(im.path), im.camera,
                          {"localize": {"max_image_side": max_side}})
-    assert res.success and res.inlier_points2d is not None and res.inlier_points3d is not None
+    assert res.success
+    assert res.inlier_points2d is not None
+    assert res.inlier_points3d is not None
     uv, _ = project(im.camera.K, im.cam_from_world, res.inlier_points3d)
     assert np.median(np.linalg.norm(uv - res.inlier_points2d, axis=1)) < 4.0
     assert res.inlier_points2d[:, 0].max() > 0.6 * im.camera.width
@@ -95,13 +98,17 @@ def test_match_image_then_pose_is_localize_image(small_map):
     ov = {"localize": {"max_image_side": 480}, "refine": {"enabled": False}}
     res = localize_image(m, img, im.camera, ov)
     mt = match_image(m, img, im.camera, ov)
-    assert mt.camera.width == 480 and mt.input_camera == im.camera
-    assert len(mt.points2d) == res.num_matches and mt.num_keypoints == res.num_keypoints
-    assert np.all(mt.probability > 0.5) and len(np.unique(mt.index3d)) == len(mt.index3d)
+    assert mt.camera.width == 480
+    assert mt.input_camera == im.camera
+    assert len(mt.points2d) == res.num_matches
+    assert mt.num_keypoints == res.num_keypoints
+    assert np.all(mt.probability > 0.5)
+    assert len(np.unique(mt.index3d)) == len(mt.index3d)
     assert np.allclose(mt.points3d, m.xyz[mt.index3d])
     cfg = m.resolved_config["pose"]
     est = estimate_pose(mt.points2d, mt.points3d, mt.camera, cfg, prior=mt.probability)
-    assert est is not None and res.cam_from_world is not None
+    assert est is not None
+    assert res.cam_from_world is not None
     assert np.array_equal(est.cam_from_world.R, res.cam_from_world.R)
     assert np.array_equal(est.cam_from_world.t, res.cam_from_world.t)
     other = estimate_pose(mt.points2d, mt.points3d, mt.camera, {**cfg, "seed": 7},
@@ -115,7 +122,9 @@ def test_textureless_image_fails_cleanly(small_map):
     m = load_map(map_dir)
     grey = np.full((480, 640, 3), 128, np.uint8)
     res = localize_image(m, grey, Camera(525, 525, 319.5, 239.5, 640, 480))
-    assert not res.success and res.cam_from_world is None and res.reason
+    assert not res.success
+    assert res.cam_from_world is None
+    assert res.reason
 
 
 def test_camera_size_mismatch_is_an_input_error(small_map):
@@ -128,7 +137,8 @@ def test_camera_size_mismatch_is_an_input_error(small_map):
 def test_build_resumes_from_stage_outputs(small_map, tmp_path):
     scene, map_dir = small_map
     work = map_dir.parent / ".small.work"
-    assert (work / "features3d.npz").is_file() and any((work / "pairs").iterdir())
+    assert (work / "features3d.npz").is_file()
+    assert any((work / "pairs").iterdir())
     mtimes = {f: (work / f).stat().st_mtime_ns for f in ("features3d.npz", "matcher.npz")}
     rep = build_map(scene, tmp_path / "again", preset="fast", overrides=SMALL_MATCHER,
                     work_dir=work)
@@ -151,7 +161,8 @@ def test_guided_refinement_sharpens_the_fast_pose(small_map):
 
     scene, map_dir = small_map
     m = load_map(map_dir)
-    assert m.lifted is not None and len(m.lifted) == m.meta["stats"]["n_lifted"] > 1000
+    assert m.lifted is not None
+    assert len(m.lifted) == m.meta["stats"]["n_lifted"] > 1000
     on = evaluate(m, scene)
     off = evaluate(m, scene, overrides={"refine": {"enabled": False}})
     assert sum(q["refined"] for q in on["queries"]) >= 3
@@ -161,10 +172,12 @@ def test_guided_refinement_sharpens_the_fast_pose(small_map):
     legacy = dataclasses.replace(m, lifted=None)
     im = read_scene(scene).split("query")[0]
     res = localize_image(legacy, load_image(im.path), im.camera)
-    assert res.success and res.refinement is None and "refine" not in res.timings_ms
+    assert res.success
+    assert res.refinement is None
+    assert "refine" not in res.timings_ms
 
 
-@pytest.mark.parametrize("w,h", [(1024, 1), (1, 1024), (2050, 2)])
+@pytest.mark.parametrize(("w", "h"), [(1024, 1), (1, 1024), (2050, 2)])
 def test_scale_query_refuses_a_side_downscaled_to_zero(w, h):
     """Issue 12: an image >= 1024 x as long as wide (over 512 px) gave a 0-px side and
     cv2.resize raised; it is now an input error that names the aspect ratio."""
@@ -173,10 +186,13 @@ def test_scale_query_refuses_a_side_downscaled_to_zero(w, h):
     img = np.zeros((h, w, 3), np.uint8)
     with pytest.raises(InvalidInputError, match="aspect ratio") as e:
         scale_query(img, Camera(500.0, 500.0, 0.0, 0.0, w, h), 512)
-    assert e.value.details["width"] == w and e.value.details["height"] == h
+    assert e.value.details["width"] == w
+    assert e.value.details["height"] == h
     # the same shape below max_side, or with no downscaling, is left alone
     out, cam = scale_query(img, Camera(500.0, 500.0, 0.0, 0.0, w, h), 0)
-    assert out is img and (cam.width, cam.height) == (w, h)
+    assert out is img
+    assert (cam.width, cam.height) == (w, h)
     img2 = np.zeros((2, 512, 3), np.uint8)
     out, cam = scale_query(img2, Camera(500.0, 500.0, 0.0, 0.0, 512, 2), 256)
-    assert out.shape[:2] == (1, 256) and (cam.width, cam.height) == (256, 1)
+    assert out.shape[:2] == (1, 256)
+    assert (cam.width, cam.height) == (256, 1)

@@ -30,7 +30,8 @@ def test_rotation_error_on_non_orthonormal_input():
 def test_quaternion_roundtrip_and_so3_projection():
     R = project_to_so3(rot_z(40) + 1e-3)
     q = quat_wxyz_from_matrix(R)
-    assert q[0] >= 0 and math.isclose(np.linalg.norm(q), 1.0)
+    assert q[0] >= 0
+    assert math.isclose(np.linalg.norm(q), 1.0)
     assert np.allclose(matrix_from_quat_wxyz(q), R, atol=1e-9)
 
 
@@ -39,7 +40,8 @@ def test_summary_counts_unlocalized_as_infinite():
     est = Pose(rot_z(1.0), np.array([0.03, 0.0, 0.0]))
     e1 = pose_errors(gt, est)
     e2 = pose_errors(gt, None)
-    assert math.isclose(e1[0], 0.03) and math.isclose(e1[1], 1.0)
+    assert math.isclose(e1[0], 0.03)
+    assert math.isclose(e1[1], 1.0)
     assert e2 == (math.inf, math.inf)
     s = summarize([e1[0], e2[0]], [e1[1], e2[1]], [10.0, 20.0], [True, False])
     assert s["localized_fraction"] == 0.5

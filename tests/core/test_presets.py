@@ -28,7 +28,7 @@ def test_min_probability_from_one_half_up_is_kept(value: float) -> None:
 
 
 def test_a_section_replaced_by_a_non_object_is_refused():
-    with pytest.raises(InvalidInputError, match="config.pose must be an object"):
+    with pytest.raises(InvalidInputError, match=r"config\.pose must be an object"):
         build_config("fast", {"pose": 5})
-    with pytest.raises(InvalidInputError, match="config.matcher.fine must be an object"):
+    with pytest.raises(InvalidInputError, match=r"config\.matcher\.fine must be an object"):
         build_config("fast", {"matcher": {"fine": [1, 2]}})

@@ -29,9 +29,11 @@ def test_training_poses_are_written_off_and_queries_exact(scene):
     trains, queries = make_cameras(make_world(5, room), cam, room, 5, query_yaw_sd=0.25)
     for im, truth in zip(sc.split("train"), trains, strict=True):
         dp, dr = pose_errors(truth, im.cam_from_world)
-        assert dp == pytest.approx(0.005, abs=1e-9) and dr == pytest.approx(0.3, abs=1e-6)
+        assert dp == pytest.approx(0.005, abs=1e-9)
+        assert dr == pytest.approx(0.3, abs=1e-6)
     for im, truth in zip(sc.split("query"), queries, strict=True):
-        assert im.file.endswith(".jpg") and (scene / im.file).read_bytes()[:2] == b"\xff\xd8"
+        assert im.file.endswith(".jpg")
+        assert (scene / im.file).read_bytes()[:2] == b"\xff\xd8"
         assert pose_errors(truth, im.cam_from_world)[0] < 1e-12
 
 
@@ -49,7 +51,8 @@ def test_perturb_pose_moves_by_the_asked_amount():
     p = look_pose(np.array([1.0, 2.0, 1.5]), 0.3, -0.1, 0.0)
     q = perturb_pose(p, rng, 0.5, 0.01)
     dp, dr = pose_errors(p, q)
-    assert dp == pytest.approx(0.01) and dr == pytest.approx(0.5)
+    assert dp == pytest.approx(0.01)
+    assert dr == pytest.approx(0.5)
 
 
 def test_bad_knobs_are_rejected(tmp_path):

@@ -26,7 +26,8 @@ def scene_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_reads_back_with_splits(scene_dir: Path) -> None:
     scene = read_scene(scene_dir)
-    assert len(scene.split("train")) == 6 and len(scene.split("query")) == 2
+    assert len(scene.split("train")) == 6
+    assert len(scene.split("query")) == 2
     cloud = scene.load_cloud()
     assert 100_000 < len(cloud) < 1_500_000
     lo, hi = cloud.xyz.min(0), cloud.xyz.max(0)

@@ -87,7 +87,7 @@ def parse_slice(text: str) -> slice:
         raise InvalidInputError(f"frame slice {text!r}: fields must be integers") from e
     if len(vals) == 1 and vals[0] is not None:
         vals = [vals[0], vals[0] + 1]
-    start, stop, step = (vals + [None])[:3]
+    start, stop, step = ([*vals, None])[:3]
     if any(x is not None and x < 0 for x in (start, stop)):
         raise InvalidInputError(f"frame slice {text!r}: frame numbers must be >= 0")
     if step is not None and step <= 0:

@@ -23,7 +23,7 @@ def blob_plane(seed: int = 0, size: float = 0.8, uniform_from: float = 0.5,
     Returns xyz (N, 3), rgb (N, 3) uint8 and blobs (B, 3): centre x, y and sigma (m).
     """
     rng = np.random.default_rng(seed)
-    n = int(round(size / spacing))
+    n = round(size / spacing)
     g = (np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2)
          + 0.5 + rng.uniform(-0.3, 0.3, (n * n, 2))) * spacing
     cx, cy = np.meshgrid(np.arange(0.07, uniform_from - 0.06, 0.1), np.arange(0.07, size - 0.05,
@@ -48,7 +48,9 @@ def random_motion(seed: int) -> tuple[np.ndarray, np.ndarray]:
 def test_sift3d_fires_on_blobs_not_on_uniform_patch() -> None:
     xyz, rgb, blobs = blob_plane()
     kp, scale, resp = f3.detect_keypoints(xyz, rgb, CFG)
-    assert kp.shape[1] == 3 and scale.dtype == np.float32 and resp.dtype == np.float32
+    assert kp.shape[1] == 3
+    assert scale.dtype == np.float32
+    assert resp.dtype == np.float32
     assert np.all(np.diff(resp) <= 0)  # strongest first
     # no keypoint on the flat half (blobs end ~ 3 sigma before x = 0.44)
     assert np.all(kp[:, 0] < 0.5)
@@ -73,15 +75,19 @@ def test_sift3d_rejects_blobs_cut_by_the_cloud_border() -> None:
         at_border.append(int(np.sum(kp[:, 1] < 0.085)))
         d, j = cKDTree(blobs[:, :2]).query(kp[:, :2])
         assert set(inner) <= set(j[d < 0.01])  # whole blobs are kept either way
-    assert at_border[0] >= 3 and at_border[1] == 0
+    assert at_border[0] >= 3
+    assert at_border[1] == 0
 
 
 def test_uniform_cloud_has_no_sift_keypoints() -> None:
     xyz, rgb, _ = blob_plane(size=0.3, uniform_from=0.0)
     kp, scale, resp = f3.detect_keypoints(xyz, rgb, CFG)
-    assert kp.shape == (0, 3) and scale.shape == (0,) and resp.shape == (0,)
+    assert kp.shape == (0, 3)
+    assert scale.shape == (0,)
+    assert resp.shape == (0,)
     out = f3.extract_3d(xyz, rgb, CFG)
-    assert len(out) == 0 and out.descriptors.shape == (0, 32)
+    assert len(out) == 0
+    assert out.descriptors.shape == (0, 32)
 
 
 def test_sift3d_is_repeatable_under_rigid_motion() -> None:
@@ -99,7 +105,7 @@ def test_sift3d_is_repeatable_under_rigid_motion() -> None:
 def noise_plane(seed: int = 0, size: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Plane z = 0 (jittered 5 mm grid) with a random, non-repeating colour texture."""
     rng = np.random.default_rng(seed)
-    n = int(round(size / VOXEL))
+    n = round(size / VOXEL)
     g = (np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2)
          + 0.5 + rng.uniform(-0.3, 0.3, (n * n, 2))) * VOXEL
     inten = np.full(len(g), 0.5)
@@ -138,11 +144,13 @@ def test_rift_is_rotation_invariant(kind: str) -> None:
     else:
         R, t = random_motion(7)
     d0, d1 = _rift(xyz, rgb, kp), _rift(xyz @ R.T + t, rgb, kp @ R.T + t)
-    assert d0.shape == (len(kp), 32) and d0.dtype == np.float32
+    assert d0.shape == (len(kp), 32)
+    assert d0.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(d0, axis=1), 1.0, atol=1e-5)
     same = np.sum(d0 * d1, axis=1)  # the cloud was resampled: not bit-exact
     other = (d0 @ d1.T)[~np.eye(len(kp), dtype=bool)]
-    assert same.mean() > 0.95 and same.min() > 0.85
+    assert same.mean() > 0.95
+    assert same.min() > 0.85
     assert other.mean() < same.mean() - 0.15
 
 
@@ -192,7 +200,8 @@ def test_harris3d_fires_on_box_corners_only() -> None:
     d, j = cKDTree(corners).query(kp)
     assert np.all(d < 0.03)  # nothing on faces or along edges
     assert len(np.unique(j)) == 8  # every corner found
-    assert np.all(scale == np.float32(0.03)) and np.all(resp >= 1e-3)
+    assert np.all(scale == np.float32(0.03))
+    assert np.all(resp >= 1e-3)
 
 
 def test_curvature_channel_sees_geometry_that_intensity_misses() -> None:
@@ -204,7 +213,9 @@ def test_curvature_channel_sees_geometry_that_intensity_misses() -> None:
                              "min_contrast_curvature": 0.001}}
     kp, _, _ = f3.detect_keypoints(xyz, rgb, cfg)
     r = np.hypot(kp[:, 0] - 0.2, kp[:, 1] - 0.2)
-    assert len(kp) > 0 and r.min() < 0.015 and r.max() < 0.08
+    assert len(kp) > 0
+    assert r.min() < 0.015
+    assert r.max() < 0.08
 
 
 def test_extract_3d_output_and_progress() -> None:
@@ -212,11 +223,14 @@ def test_extract_3d_output_and_progress() -> None:
     stages: list[tuple[str, float]] = []
     out = f3.extract_3d(xyz, rgb, {**CFG, "max_keypoints": 10},
                         progress=lambda s, f: stages.append((s, f)))
-    assert len(out) == 10 and out.xyz.dtype == np.float64
-    assert out.descriptors.shape == (10, 32) and out.descriptors.dtype == np.float32
+    assert len(out) == 10
+    assert out.xyz.dtype == np.float64
+    assert out.descriptors.shape == (10, 32)
+    assert out.descriptors.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(out.descriptors, axis=1), 1.0, atol=1e-5)
     assert np.all(np.diff(out.response) <= 0)
-    assert stages[0][1] == 0.0 and stages[-1] == ("done", 1.0)
+    assert stages[0][1] == 0.0
+    assert stages[-1] == ("done", 1.0)
     assert [f for _, f in stages] == sorted(f for _, f in stages)
     # keypoints are points of the voxelised cloud
     assert np.all(cKDTree(xyz).query(out.xyz)[0] < VOXEL)
@@ -228,7 +242,7 @@ def test_descriptor_length_follows_config() -> None:
     assert out.descriptors.shape == (len(out), 15)
 
 
-@pytest.mark.parametrize("xyz, rgb", [
+@pytest.mark.parametrize(("xyz", "rgb"), [
     (np.zeros((10, 2)), np.zeros((10, 3), np.uint8)),
     (np.zeros((0, 3)), np.zeros((0, 3), np.uint8)),
     (np.zeros(30), np.zeros((10, 3), np.uint8)),

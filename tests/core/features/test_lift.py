@@ -57,9 +57,11 @@ def test_lifted_arrays_round_trip_and_validate():
              (np.ones((3, 3)), np.ones((3, 128), np.uint8))]
     poses = [Pose(np.eye(3), np.zeros(3)), Pose(np.eye(3), np.ones(3))]
     lf = LiftedFeatures.from_views(views, poses)
-    assert lf.image.tolist() == [0, 0, 1, 1, 1] and lf.offsets.tolist() == [0, 2, 5]
+    assert lf.image.tolist() == [0, 0, 1, 1, 1]
+    assert lf.offsets.tolist() == [0, 2, 5]
     back = LiftedFeatures.from_arrays(lf.arrays())
-    assert np.array_equal(back.xyz, lf.xyz) and np.array_equal(back.view_center, lf.view_center)
+    assert np.array_equal(back.xyz, lf.xyz)
+    assert np.array_equal(back.view_center, lf.view_center)
     bad = lf.arrays() | {"image": np.array([0, 1, 0, 1, 1], np.int32)}  # not grouped by view
     with pytest.raises(MapFormatError):
         LiftedFeatures.from_arrays(bad)

@@ -14,7 +14,8 @@ def test_voxelize_averages_points_and_intensity_per_cell() -> None:
                     [-0.05, 0.0, 0.0]])
     rgb = np.array([[255, 255, 255], [0, 0, 0], [255, 0, 0], [0, 255, 0]], np.uint8)
     inv, cnt = scalespace.cells(xyz, 0.1)
-    assert inv.tolist() == [1, 1, 2, 0] and cnt.tolist() == [1, 2, 1]
+    assert inv.tolist() == [1, 1, 2, 0]
+    assert cnt.tolist() == [1, 2, 1]
     ctr, inten = scalespace.voxelize(xyz, rgb, 0.1)
     np.testing.assert_allclose(ctr, [[-0.05, 0, 0], [0.05, 0.03, 0.02], [0.25, 0.01, 0.01]])
     np.testing.assert_allclose(inten, [0.587, 0.5, 0.299])
@@ -41,7 +42,8 @@ def test_smooth_points_matches_brute_force_gaussian() -> None:
     val = np.sin(pos[:, 0] / 4) + pos[:, 1] / 25
     sigmas = np.array([1.5, 2.5, 4.0])
     out = scalespace.smooth_points(pos, cnt, np.column_stack([cnt * val, cnt]), sigmas)
-    assert out.shape == (3, len(pos), 2) and out.dtype == np.float32
+    assert out.shape == (3, len(pos), 2)
+    assert out.dtype == np.float32
     np.testing.assert_allclose(out[:, :, 1], 1.0, rtol=1e-5)  # normalised: constants stay
     d2 = cdist(pos, pos, "sqeuclidean")
     for s, sigma in enumerate(sigmas):

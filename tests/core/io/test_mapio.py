@@ -30,7 +30,9 @@ def _save(path, matcher, tag="a"):
 def test_roundtrip(tmp_path, matcher):
     v = _save(tmp_path / "m1", matcher)
     m = load_map(tmp_path / "m1")
-    assert m.map_id == "m1" and m.version == v and m.n_keypoints == 50
+    assert m.map_id == "m1"
+    assert m.version == v
+    assert m.n_keypoints == 50
     X = np.random.default_rng(1).random((20, 160)).astype(np.float32)
     assert np.array_equal(m.matcher.fine.predict_proba(X), matcher[0].fine.predict_proba(X))
 

@@ -34,7 +34,8 @@ def test_icp_reference_undoes_drift(drifted):
     cannot be trusted (it sees much that the training frames did not) gets none."""
     root, truth = drifted
     stats = add_icp_references(root / "scene", root / "src")
-    assert stats["frames"] >= 1 and stats["frames"] + stats["skipped"] == 2
+    assert stats["frames"] >= 1
+    assert stats["frames"] + stats["skipped"] == 2
     sc = read_scene(root / "scene")
     written = 0
     for im, n in zip(sc.split("query"), (10, 11), strict=True):
@@ -43,7 +44,8 @@ def test_icp_reference_undoes_drift(drifted):
         assert before[0] > 0.015
         if "map_icp" in im.references:
             after = pose_errors(colour_truth, im.references["map_icp"])
-            assert after[0] < 0.005 and after[1] < 0.2, (before, after)
+            assert after[0] < 0.005, (before, after)
+            assert after[1] < 0.2, (before, after)
             written += 1
     assert written == stats["frames"]
 
@@ -68,5 +70,5 @@ def test_malformed_references_are_a_scene_format_error(drifted, tmp_path, refs):
     doc = json.loads((scene / "cameras.json").read_text())
     doc["images"][-1]["references"] = refs
     (scene / "cameras.json").write_text(json.dumps(doc))
-    with pytest.raises(SceneFormatError, match="references|lacks key"):
+    with pytest.raises(SceneFormatError, match=r"references|lacks key"):
         read_scene(scene)

@@ -23,7 +23,8 @@ def make(root, file="images/a.png"):
 def test_roundtrip(tmp_path):
     make(tmp_path / "s")
     sc = read_scene(tmp_path / "s")
-    assert len(sc.split("train")) == 1 and len(sc.load_cloud()) == 3
+    assert len(sc.split("train")) == 1
+    assert len(sc.load_cloud()) == 3
     assert oct((tmp_path / "s" / "cameras.json").stat().st_mode & 0o777) == "0o644"
 
 

@@ -27,7 +27,7 @@ def need_data() -> Path:
     return DATA
 
 
-@pytest.mark.parametrize("text, expected", [
+@pytest.mark.parametrize(("text", "expected"), [
     ("0:550:1", slice(0, 550, 1)),
     ("560:700:5", slice(560, 700, 5)),
     ("0:20", slice(0, 20, None)),
@@ -68,7 +68,8 @@ def test_no_baseline_keeps_depth_pose(tmp_path: Path) -> None:
     src = need_data()
     rep = import_7scenes(src, tmp_path, slice(0, 20, 10), slice(30, 31), voxel_size=0.05,
                          measure_registration=False, color_baseline=False, fuse_every=2)
-    assert rep.color_offset == (0.0, 0.0, 0.0) and not rep.registration_measured
+    assert rep.color_offset == (0.0, 0.0, 0.0)
+    assert not rep.registration_measured
     im = read_scene(tmp_path).split("query")[0]
     T = np.loadtxt(src / "frame-000030.pose.txt")
     np.testing.assert_allclose(im.cam_from_world.center, T[:3, 3], atol=1e-12)
@@ -103,8 +104,10 @@ def test_small_import_reads_back(small_scene: tuple[Path, ImportReport]) -> None
     dst, rep = small_scene
     assert (rep.n_train, rep.n_query) == (4, 2)
     assert rep.registration_measured
-    fx, fy, cx, cy = rep.color_intrinsics
-    assert 505 < fx < 545 and abs(cx - 320) < 15 and abs(cy - 240) < 15
+    fx, _fy, cx, cy = rep.color_intrinsics
+    assert 505 < fx < 545
+    assert abs(cx - 320) < 15
+    assert abs(cy - 240) < 15
     scene = read_scene(dst)
     assert [im.file for im in scene.split("query")] == [
         "images/frame-000560.color.jpg", "images/frame-000565.color.jpg"]

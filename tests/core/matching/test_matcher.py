@@ -81,7 +81,8 @@ def test_forest_early_exit_is_exact_above_the_cut():
         above = exact > cut + 1e-6
         assert 50 < above.sum() < len(exact)
         assert np.allclose(got[above], exact[above], atol=1e-6)
-        assert np.all(got[~above] <= cut + 1e-6) and np.all(got[~above] >= exact[~above] - 1e-6)
+        assert np.all(got[~above] <= cut + 1e-6)
+        assert np.all(got[~above] >= exact[~above] - 1e-6)
 
 
 def test_two_way_best_is_mutual():

@@ -68,7 +68,8 @@ def test_alpha_pairing_is_one_to_one_and_nearest_wins():
     # keypoint 0 (0.8 px, and keypoint 0's nearest projection is 1: mutual); 2 pairs with 2
     # (3 px); projection 3 has nothing within alpha (10 px)
     assert pairs == {(0, 1), (1, 0), (2, 2)}
-    assert len(set(ip.tolist())) == len(ip) and len(set(ik.tolist())) == len(ik)
+    assert len(set(ip.tolist())) == len(ip)
+    assert len(set(ik.tolist())) == len(ik)
     assert np.all(d < 5.0)
 
 
@@ -87,4 +88,5 @@ def test_negatives_respect_beta_and_gamma():
     assert np.all(np.linalg.norm(desc3d[pos_kp[npos]] - desc3d[nkp], axis=1) >= 0.3)
     ts = TrainingSet(pos_desc, pos_kp, np.zeros(500, np.int64), npos, nkp)
     X, y = ts.pairs(desc3d)
-    assert X.shape == (500 + len(npos), 160) and y.sum() == 500
+    assert X.shape == (500 + len(npos), 160)
+    assert y.sum() == 500

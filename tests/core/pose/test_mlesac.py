@@ -29,8 +29,10 @@ def test_sq_errors_projects_and_flags_points_behind() -> None:
     uv = np.array([[319.5, 239.5], [319.5 + 525 * 0.1 / 3 + 3.0, 239.5 - 525 * 0.2 / 3],
                    [0.0, 0.0]])
     e2, valid = sq_errors(pose.R[None], pose.t[None], uv, X, CAM)
-    assert e2.shape == (1, 3) and valid.tolist() == [[True, True, False]]
-    assert np.allclose(e2[0, :2], [0.0, 9.0]) and np.isinf(e2[0, 2])
+    assert e2.shape == (1, 3)
+    assert valid.tolist() == [[True, True, False]]
+    assert np.allclose(e2[0, :2], [0.0, 9.0])
+    assert np.isinf(e2[0, 2])
 
 def test_mlesac_likelihood_is_not_inlier_counting() -> None:
     sigma, area = sigma_from_threshold(8.0), 640.0 * 480.0
@@ -40,7 +42,8 @@ def test_mlesac_likelihood_is_not_inlier_counting() -> None:
     valid = np.ones(100, bool)
     assert np.sum(tight < 64) == np.sum(loose < 64)
     nll, gamma = mlesac_negative_log_likelihood(np.stack([tight, loose]), valid, sigma, area)
-    assert nll.shape == (2,) and gamma.shape == (2,)
+    assert nll.shape == (2,)
+    assert gamma.shape == (2,)
     assert nll[0] < nll[1]
     assert 0.4 < gamma[0] < 0.6  # EM finds the 50 % mixing weight
     # points behind the camera are outliers whatever their error

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -62,7 +63,8 @@ def test_recovers_pose_under_80_percent_outliers(method: str) -> None:
     tp = np.sum(est.inliers & truth)
     assert tp / truth.sum() > 0.9  # recall
     assert tp / est.inliers.sum() > 0.9  # precision
-    assert est.inliers.dtype == bool and est.inliers.shape == (len(uv),)
+    assert est.inliers.dtype == bool
+    assert est.inliers.shape == (len(uv),)
     assert est.num_inliers == int(est.inliers.sum())
     assert 0.5 < est.reprojection_rmse_px < 2.5
     assert np.isfinite(est.score)
@@ -83,7 +85,8 @@ def test_mlesac_is_deterministic_and_adaptive() -> None:
     uv, X, _, _ = _scene(n_in=300, n_out=200, seed=4)
     a = estimate_pose(uv, X, CAM, {"seed": 7})
     b = estimate_pose(uv, X, CAM, {"seed": 7})
-    assert a is not None and b is not None
+    assert a is not None
+    assert b is not None
     np.testing.assert_array_equal(a.inliers, b.inliers)
     np.testing.assert_allclose(a.cam_from_world.t, b.cam_from_world.t)
     # 60 % inliers: ~38 samples needed at 0.9999, so it stops at min_iterations (+ one batch)
@@ -98,7 +101,7 @@ def test_too_few_points_or_all_outliers_returns_none(method: str) -> None:
     assert estimate_pose(np.zeros((0, 2)), np.zeros((0, 3)), CAM) is None
     rng = np.random.default_rng(5)
     uv_bad = np.column_stack([rng.uniform(0, 640, 200), rng.uniform(0, 480, 200)])
-    X_bad = rng.uniform(-2, 2, (200, 3)) + [0, 0, 4]
+    X_bad = [*rng.uniform(-2, 2, (200, 3)), 0, 0, 4]
     assert estimate_pose(uv_bad, X_bad, CAM, {"method": method, "max_iterations": 500}) is None
 
 
@@ -113,7 +116,8 @@ def test_degenerate_points_return_none(method: str) -> None:
 def test_minimal_exact_set(method: str) -> None:
     uv, X, gt, _ = _scene(n_in=5, n_out=0, noise=0.0)
     est = estimate_pose(uv, X, CAM, {"method": method, "min_inliers": 4})
-    assert est is not None and est.num_inliers == 5
+    assert est is not None
+    assert est.num_inliers == 5
     assert _rot_err_deg(est.cam_from_world.R, gt.R) < 0.01
 
 
@@ -158,14 +162,16 @@ def test_guided_sampling_uses_the_prior_and_stops_earlier() -> None:
     prior = np.where(truth, rng.uniform(0.6, 0.95, len(truth)), rng.uniform(0.5, 0.75, len(truth)))
     uni = estimate_pose(uv, X, CAM, {}, prior=prior)
     gui = estimate_pose(uv, X, CAM, {"sampling": "guided"}, prior=prior)
-    assert uni is not None and gui is not None
+    assert uni is not None
+    assert gui is not None
     for est in (uni, gui):
         assert np.linalg.norm(est.cam_from_world.center - pose.center) < 0.05
         assert est.inliers[truth].mean() > 0.9
     assert gui.iterations < uni.iterations / 3
     # without a prior, guided falls back to uniform sampling
     same = estimate_pose(uv, X, CAM, {"sampling": "guided"})
-    assert same is not None and same.iterations == uni.iterations
+    assert same is not None
+    assert same.iterations == uni.iterations
     with pytest.raises(InvalidInputError):
         estimate_pose(uv, X, CAM, {"sampling": "guided"}, prior=prior[:-1])
 
@@ -189,8 +195,9 @@ def test_pose_confidence_range_and_monotone() -> None:
         c = pose_confidence(e, 200)
         assert 0.0 <= c <= 1.0
         vals.append(c)
-    assert all(a < b for a, b in zip(vals, vals[1:], strict=False))
-    assert vals[-1] > 0.95 and vals[0] < 0.05
+    assert all(a < b for a, b in itertools.pairwise(vals))
+    assert vals[-1] > 0.95
+    assert vals[0] < 0.05
     sharp = pose_confidence(dataclasses.replace(est, reprojection_rmse_px=0.5), 200)
     blurry = pose_confidence(dataclasses.replace(est, reprojection_rmse_px=6.0), 200)
     assert sharp > blurry

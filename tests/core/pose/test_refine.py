@@ -55,9 +55,12 @@ def test_recovers_the_exact_pose_from_a_perturbed_one():
     coarse = _perturb(truth, 0.4, 0.02)  # ~6-8 px off at 2-4 m
     before = pose_errors(coarse, truth)
     ref = refine_pose(coarse, kp, desc, CAM, lifted, {"enabled": True})
-    assert ref.accepted and ref.reason is None
+    assert ref.accepted
+    assert ref.reason is None
     err = pose_errors(ref.cam_from_world, truth)
-    assert before[0] > 0.02 and err[0] < 1e-3 and err[1] < 0.01
+    assert before[0] > 0.02
+    assert err[0] < 1e-3
+    assert err[1] < 0.01
     assert ref.num_inliers >= 0.9 * len(uv)
     assert ref.cost_after <= ref.cost_before
 
@@ -71,7 +74,8 @@ def test_never_returns_a_worse_supported_pose():
     kp, _ = project(CAM.K, shifted, pts[:400])  # a few query keypoints agree with `shifted`
     learned = (uv, pts, 4.0)  # ... many learned matches with `truth`
     ref = refine_pose(truth, kp, desc[:400], CAM, lifted, {"enabled": True}, learned)
-    assert not ref.accepted and ref.cam_from_world is truth
+    assert not ref.accepted
+    assert ref.cam_from_world is truth
     assert ref.cost_after > ref.cost_before
     assert "less supported" in (ref.reason or "")
     for seed in range(4):  # and whenever a pose is accepted, it costs no more
@@ -83,15 +87,18 @@ def test_never_returns_a_worse_supported_pose():
         if out.accepted:
             c_in = msac_cost(coarse, uv[:300], pts[:300], CAM, 8.0)
             c_out = msac_cost(out.cam_from_world, uv[:300], pts[:300], CAM, 8.0)
-            assert out.cost_after <= out.cost_before and c_out <= c_in + out.num_matches
+            assert out.cost_after <= out.cost_before
+            assert c_out <= c_in + out.num_matches
 
 
 def test_too_few_guided_matches_keeps_the_coarse_pose():
     rng = np.random.default_rng(2)
-    truth, _, uv, desc, lifted = _scene(rng)
+    _truth, _, uv, desc, lifted = _scene(rng)
     far = look_pose(np.array([0.0, 0.0, 1.5]), np.pi, 0.0, 0.0)  # looking away: nothing near
     ref = refine_pose(far, uv, desc, CAM, lifted, {"enabled": True})
-    assert not ref.accepted and ref.cam_from_world is far and ref.num_matches == 0
+    assert not ref.accepted
+    assert ref.cam_from_world is far
+    assert ref.num_matches == 0
     assert "too few guided matches" in (ref.reason or "")
 
 
@@ -122,7 +129,7 @@ def test_view_offsets_average_out_training_view_errors():
     from core.pose.refine import solve_view_offsets
 
     rng = np.random.default_rng(5)
-    truth, pts, uv, desc, lifted = _scene(rng, n=3000)
+    truth, _pts, uv, desc, lifted = _scene(rng, n=3000)
     shift = rng.normal(0, 1, (6, 3))
     shift *= 0.025 / np.linalg.norm(shift, axis=1, keepdims=True)
     shift -= shift.mean(axis=0)  # the views' errors average to zero
@@ -133,12 +140,15 @@ def test_view_offsets_average_out_training_view_errors():
                            {"enabled": True, "view_offsets": True})
     e_plain = pose_errors(truth, plain.cam_from_world)[0]
     e_deb = pose_errors(truth, debiased.cam_from_world)[0]
-    assert debiased.accepted and e_deb < 0.6 * e_plain and e_deb < 0.005
+    assert debiased.accepted
+    assert e_deb < 0.6 * e_plain
+    assert e_deb < 0.005
     # offsets alone: exact points, zero offsets recovered
     view = lifted.image[:300]
     pose, off, vids = solve_view_offsets(
         project(CAM.K, truth, lifted.xyz[:300])[0], lifted.xyz[:300], view, CAM, coarse, 1.5)
-    assert np.abs(off).max() < 1e-6 and pose_errors(truth, pose)[0] < 1e-6
+    assert np.abs(off).max() < 1e-6
+    assert pose_errors(truth, pose)[0] < 1e-6
     assert vids.tolist() == sorted(set(view.tolist()))
 
 
@@ -151,4 +161,5 @@ def test_degenerate_matches_never_raise():
     for cfg in ({"enabled": True}, {"enabled": True, "view_offsets": True}):
         out = refine_pose(truth, uv, desc, CAM, flat, cfg)
         pose = out.cam_from_world
-        assert np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))
+        assert np.all(np.isfinite(pose.R))
+        assert np.all(np.isfinite(pose.t))
