@@ -101,7 +101,7 @@ def test_too_few_points_or_all_outliers_returns_none(method: str) -> None:
     assert estimate_pose(np.zeros((0, 2)), np.zeros((0, 3)), CAM) is None
     rng = np.random.default_rng(5)
     uv_bad = np.column_stack([rng.uniform(0, 640, 200), rng.uniform(0, 480, 200)])
-    X_bad = [*rng.uniform(-2, 2, (200, 3)), 0, 0, 4]
+    X_bad = rng.uniform(-2, 2, (200, 3)) + np.array([0.0, 0.0, 4.0])
     assert estimate_pose(uv_bad, X_bad, CAM, {"method": method, "max_iterations": 500}) is None
 
 
