@@ -31,11 +31,14 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+import poselib
 
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError
-from core.geometry import Camera, Pose
+from core.geometry import Camera, Pose, project
 from core.matching.trainingset import zbuffer
+from core.metrics import pose_errors
+from core.pose.estimate import from_poselib, poselib_camera, to_poselib
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "window_px": 5,        # block around a keypoint whose z-buffer depths are read (odd)
@@ -84,24 +87,16 @@ def correct_view_pose(camera: Camera, pose: Pose, points2d: np.ndarray, points3d
                       config: Mapping[str, Any] | None = None) -> Pose:
     """``pose`` re-estimated from a view's pairs ``points2d`` (N, 2) px <-> ``points3d`` (N, 3)
     m (module docstring); the written ``pose`` when the correction is refused."""
-    import poselib
-
-    from core.geometry import project
-    from core.metrics import pose_errors
-
     cfg = merge_config(DEFAULT_CONFIG, config, "lift")
     if len(points2d) < 30:
         return pose
-    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
-           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
-    start = poselib.CameraPose()
-    start.R, start.t = pose.R, pose.t
     out, _ = poselib.refine_absolute_pose(np.asarray(points2d, np.float64),
-                                          np.asarray(points3d, np.float64), start, cam,
+                                          np.asarray(points3d, np.float64), to_poselib(pose),
+                                          poselib_camera(camera),
                                           {"loss_type": "CAUCHY", "loss_scale": 2.0,
                                            "max_iterations": 100})
-    new = Pose(np.asarray(out.R, np.float64), np.asarray(out.t, np.float64))
-    if not (np.all(np.isfinite(new.R)) and np.all(np.isfinite(new.t))):
+    new = from_poselib(out)
+    if new is None:
         return pose
     dp, dr = pose_errors(pose, new)
     uv, z = project(camera.K, new, points3d)

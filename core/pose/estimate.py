@@ -75,11 +75,31 @@ class PoseEstimate:
 
 
 
+def poselib_camera(camera: Camera) -> dict[str, Any]:
+    """PoseLib's camera dict of a pinhole ``Camera``."""
+    return {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
+            "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+
+
+def to_poselib(pose: Pose) -> poselib.CameraPose:
+    """A ``cam_from_world`` as PoseLib's CameraPose (same convention)."""
+    out = poselib.CameraPose()
+    out.R, out.t = pose.R, pose.t
+    return out
+
+
+def from_poselib(pose: poselib.CameraPose) -> Pose | None:
+    """PoseLib's CameraPose as a ``Pose``; None when it is not finite."""
+    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None
+    return Pose(R, t)
+
+
 def _poselib(uv: np.ndarray, X: np.ndarray, camera: Camera, cfg: Mapping[str, Any],
              prior: np.ndarray | None = None) -> tuple[Pose, int] | None:
     """PoseLib LO-RANSAC (P3P samples, local optimisation, Cauchy bundle adjustment)."""
-    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
-           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+    cam = poselib_camera(camera)
     ransac = {"max_reproj_error": float(cfg["threshold_px"]),
               "max_iterations": int(cfg["max_iterations"]),
               "min_iterations": min(int(cfg["min_iterations"]), int(cfg["max_iterations"])),

@@ -43,7 +43,12 @@ from core.config import merge_config
 from core.errors import InvalidInputError
 from core.features.lift import LiftedFeatures
 from core.geometry import Camera, Pose, project
-from core.pose.estimate import reprojection_residuals
+from core.pose.estimate import (
+    from_poselib,
+    poselib_camera,
+    reprojection_residuals,
+    to_poselib,
+)
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,        # off in the paper preset (the method as published)
@@ -283,21 +288,15 @@ def msac_cost(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: fl
 
 def _solve(uv: np.ndarray, X: np.ndarray, camera: Camera, init: Pose, cfg: Mapping[str, Any]
            ) -> Pose | None:
-    cam = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
-           "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
     thr = float(cfg["threshold_px"])
     ransac = {"max_reproj_error": thr, "max_iterations": int(cfg["max_iterations"]),
               "min_iterations": min(50, int(cfg["max_iterations"])), "seed": int(cfg["seed"])}
     bundle = {"loss_type": "CAUCHY", "loss_scale": thr / 2.0}
-    start = poselib.CameraPose()
-    start.R, start.t = init.R, init.t
-    pose, info = poselib.estimate_absolute_pose(uv, X, cam, ransac, bundle, start)
+    pose, info = poselib.estimate_absolute_pose(uv, X, poselib_camera(camera), ransac, bundle,
+                                                to_poselib(init))
     if int(info.get("num_inliers", 0)) == 0:
         return None
-    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
-        return None
-    return Pose(R, t)
+    return from_poselib(pose)
 
 
 def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, camera: Camera,
