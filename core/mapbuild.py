@@ -30,7 +30,7 @@ from core.io.mapio import check_map_id, json_default, save_map
 from core.io.scenes import load_image, read_scene
 from core.matching.candidates import CandidateIndex
 from core.matching.matcher import DescriptorMatcher, train_matcher
-from core.matching.trainingset import TrainingSet, pairs_for_image, sample_negatives
+from core.matching.trainingset import TrainingSet, pairs_for_image, sample_negatives, zbuffer
 from core.presets import build_config
 
 Progress = Callable[[str, float], None]
@@ -139,21 +139,25 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
         lifted = _cached(l_path, l_key) if lift_on else None
         if got is None or (lift_on and lifted is None):
             f2d = extract_2d(load_image(im.path), cfg["features2d"])
+            # one z-buffer of the cloud at the written pose serves the pairs and the lifting
+            depth = zbuffer(im.camera.K, im.cam_from_world, cloud_xyz, im.camera.width,
+                            im.camera.height)
             pr = None
             if got is None:
                 pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz,
-                                     f2d.keypoints, cfg["trainingset"])
+                                     f2d.keypoints, cfg["trainingset"], depth)
                 got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
                 _store(p_path, p_key, got)
             if lift_on and lifted is None:
                 pose = im.cam_from_world
                 if cfg["lift"]["correct_poses"]:
                     pr = pr or pairs_for_image(im.camera, pose, cloud_xyz, kp_xyz,
-                                               f2d.keypoints, cfg["trainingset"])
+                                               f2d.keypoints, cfg["trainingset"], depth)
                     pose = correct_view_pose(im.camera, pose, f2d.keypoints[pr.kp2d],
                                              kp_xyz[pr.kp3d], cfg["lift"])
                 idx, xyz = lift_keypoints(im.camera, pose, cloud_xyz, f2d.keypoints,
-                                          cfg["lift"])
+                                          cfg["lift"],
+                                          depth if pose is im.cam_from_world else None)
                 lifted = {"xyz": xyz, "descriptors": quantize(f2d.descriptors[idx]),
                           "R": pose.R, "t": pose.t}
                 _store(l_path, l_key, lifted)

@@ -107,18 +107,21 @@ def correct_view_pose(camera: Camera, pose: Pose, points2d: np.ndarray, points3d
 
 
 def lift_keypoints(camera: Camera, pose: Pose, cloud_xyz: np.ndarray, keypoints: np.ndarray,
-                   config: Mapping[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   config: Mapping[str, Any] | None = None, depth: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """Lift pixel keypoints (N, 2) of a view with ``cam_from_world`` ``pose`` to world points.
 
     Returns ``(index, xyz)``: indices (L,) of the lifted keypoints and their points (L, 3)
-    metres (see the module docstring for the rule).
+    metres (see the module docstring for the rule). ``depth``: the view's ``zbuffer`` of
+    ``cloud_xyz`` under ``pose`` when the caller has it already.
     """
     cfg = merge_config(DEFAULT_CONFIG, config, "lift")
     check_config(cfg)
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     if len(kp) == 0:
         return np.zeros(0, np.int64), np.zeros((0, 3))
-    depth = zbuffer(camera.K, pose, cloud_xyz, camera.width, camera.height)
+    if depth is None:
+        depth = zbuffer(camera.K, pose, cloud_xyz, camera.width, camera.height)
     r = int(cfg["window_px"]) // 2
     u = np.rint(kp[:, 0]).astype(np.int64)
     v = np.rint(kp[:, 1]).astype(np.int64)

@@ -129,13 +129,16 @@ def pair_one_to_one(proj: np.ndarray, kp2d: np.ndarray, alpha: float
 
 
 def pairs_for_image(camera: Camera, pose: Pose, cloud_xyz: np.ndarray, kp_xyz: np.ndarray,
-                    kp2d_xy: np.ndarray, config: Mapping[str, Any] | None = None) -> ImagePairs:
-    """Positive 2D-3D pairs of one training image (see module docstring)."""
+                    kp2d_xy: np.ndarray, config: Mapping[str, Any] | None = None,
+                    depth: np.ndarray | None = None) -> ImagePairs:
+    """Positive 2D-3D pairs of one training image (see module docstring). ``depth``: the
+    view's ``zbuffer`` of ``cloud_xyz`` when the caller has it already."""
     cfg = merge_config(DEFAULT_CONFIG, config, "trainingset")
     if int(cfg["tau_px"]) < 1:
         raise InvalidInputError("trainingset.tau_px must be >= 1")
     K = camera.K
-    depth = zbuffer(K, pose, cloud_xyz, camera.width, camera.height)
+    if depth is None:
+        depth = zbuffer(K, pose, cloud_xyz, camera.width, camera.height)
     vis, proj, n_in = visible_keypoints(K, pose, camera, kp_xyz, depth,
                                         int(cfg["tau_px"]), float(cfg["phi_m"]))
     i_p, i_k, d = pair_one_to_one(proj, kp2d_xy, float(cfg["alpha_px"]))
