@@ -58,12 +58,6 @@ def quantize(desc: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(np.asarray(desc, np.float32) * DESC_SCALE), 0, 255).astype(np.uint8)
 
 
-def dequantize(desc: np.ndarray) -> np.ndarray:
-    """uint8 descriptors (N, D) -> float32 (N, D), renormalized to unit L2 norm."""
-    d = desc.astype(np.float32)
-    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-
-
 def check_config(cfg: Mapping[str, Any]) -> None:
     w = cfg["window_px"]
     if isinstance(w, bool) or not isinstance(w, int) or w < 1 or w % 2 == 0:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.errors import InvalidInputError, MapFormatError
-from core.features.lift import LiftedFeatures, dequantize, lift_keypoints, quantize
+from core.features.lift import LiftedFeatures, lift_keypoints, quantize
 from core.geometry import Camera, Pose
 
 CAM = Camera(400.0, 400.0, 159.5, 119.5, 320, 240)
@@ -45,11 +45,14 @@ def test_holes_and_depth_edges_are_not_lifted():
 
 
 def test_quantized_descriptors_keep_their_direction():
+    """The guided matching's uint8 dot products scaled by the stored norms' inverses."""
     rng = np.random.default_rng(0)
     d = np.abs(rng.normal(size=(50, 128))).astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    back = dequantize(quantize(d))
-    assert np.min(np.sum(back * d, axis=1)) > 0.999
+    lf = LiftedFeatures.from_views([(np.zeros((50, 3)), quantize(d))],
+                                   [Pose(np.eye(3), np.zeros(3))])
+    cos = np.sum(lf.descriptors.astype(np.float32) * d, axis=1) * lf.inverse_norms
+    assert np.min(cos) > 0.999
 
 
 def test_lifted_arrays_round_trip_and_validate():
