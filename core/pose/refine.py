@@ -165,6 +165,17 @@ def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, c
     return i2[keep].astype(np.int64), li[keep].astype(np.int64)
 
 
+def _view_medians(r: np.ndarray, mask: np.ndarray, view: np.ndarray, min_per_view: int = 8
+                  ) -> dict[int, np.ndarray]:
+    """Median residual (2,) px of each view with at least ``min_per_view`` matches in ``mask``."""
+    out = {}
+    for v in np.unique(view[mask]):
+        sel = mask & (view == v)
+        if sel.sum() >= min_per_view:
+            out[int(v)] = np.median(r[sel], axis=0)
+    return out
+
+
 def view_debiased(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
                   view: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (N, 2) px of ``pose`` and in-front mask (N,). With ``view`` (N,) the training
@@ -175,25 +186,12 @@ def view_debiased(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr
     r = p - uv
     if view is None or len(uv) == 0:
         return r, z > 0
-    near = (z > 0) & (np.sum(r * r, axis=1) < (3 * thr) ** 2)
-    meds = {}
-    for v in np.unique(view[near]):
-        sel = near & (view == v)
-        if sel.sum() >= 8:
-            meds[int(v)] = np.median(r[sel], axis=0)
+    meds = _view_medians(r, (z > 0) & (np.sum(r * r, axis=1) < (3 * thr) ** 2), view)
     if len(meds) >= 2:
         mean = np.mean(list(meds.values()), axis=0)
         for v, med in meds.items():
             r[view == v] -= med - mean
     return r, z > 0
-
-
-def _inliers(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr: float,
-             view: np.ndarray | None = None) -> int:
-    if len(uv) == 0:
-        return 0
-    r, front = view_debiased(pose, uv, X, camera, thr, view)
-    return int(np.sum(front & (np.sum(r * r, axis=1) < thr * thr)))
 
 
 def view_offset_px(pose: Pose, uv: np.ndarray, X: np.ndarray, view: np.ndarray,
@@ -207,9 +205,8 @@ def view_offset_px(pose: Pose, uv: np.ndarray, X: np.ndarray, view: np.ndarray,
         return 0.0
     p, z = project(camera.K, pose, X)
     r = p - uv
-    inl = (z > 0) & (np.sum(r * r, axis=1) < thr * thr)
-    offs = [float(np.linalg.norm(np.median(r[inl & (view == v)], axis=0)))
-            for v in np.unique(view[inl]) if np.sum(inl & (view == v)) >= min_per_view]
+    meds = _view_medians(r, (z > 0) & (np.sum(r * r, axis=1) < thr * thr), view, min_per_view)
+    offs = [float(np.linalg.norm(m)) for m in meds.values()]
     return float(np.median(offs)) if len(offs) >= 2 else 0.0
 
 
@@ -336,7 +333,7 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
                                                 camera, pose, thr / 2)
     nan = float("nan")
     if len(uv) < int(cfg["min_inliers"]) or pose is coarse:
-        n_in = _inliers(coarse, uv, X, camera, thr) if len(uv) else 0
+        n_in = _support(coarse, uv, X, camera, thr, None)[1]
         return Refinement(coarse, False, len(uv), n_in, nan, nan,
                           f"too few guided matches ({len(uv)})", nan)
     view = lifted.image[li] if cfg["view_offsets"] else None
