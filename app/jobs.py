@@ -10,6 +10,7 @@ process died are marked failed at the next startup ("interrupted by restart").
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import queue
@@ -164,10 +165,14 @@ class JobManager:
     PROGRESS_INTERVAL_S = 0.25
 
     def __init__(self, store: JobStore, registry: MapRegistry, workers: int = 1,
-                 build: BuildFn | None = None) -> None:
+                 build: BuildFn | None = None, build_jobs: int = 1,
+                 scheduler: str | None = None) -> None:
         self.store = store
         self.registry = registry
-        self.build: BuildFn = build or _default_build
+        # build_jobs / scheduler: where build_map runs its tasks (settings build_jobs and
+        # dask_scheduler, as scanloc build-map --jobs / --scheduler)
+        self.build: BuildFn = build or functools.partial(_default_build, jobs=build_jobs,
+                                                         scheduler=scheduler)
         self._queue: queue.Queue[tuple[str, BuildRequest] | None] = queue.Queue()
         self._threads = [threading.Thread(target=self._work, name=f"scanloc-job-{i}",
                                           daemon=True) for i in range(workers)]

@@ -59,7 +59,9 @@ def build_state(settings: Settings, metrics: Metrics) -> AppState:
     registry.load_all()
     if settings.default_map not in registry:
         log.warning("default map %r is not loaded: /readyz answers 503", settings.default_map)
-    job_manager = JobManager(store, registry, workers=settings.job_workers)
+    job_manager = JobManager(store, registry, workers=settings.job_workers,
+                             build_jobs=settings.build_jobs,
+                             scheduler=settings.dask_scheduler)
     limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue,
                                  settings.retry_after_s)
     return AppState(settings, registry, job_manager, limiter, metrics, localize_image)

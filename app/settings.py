@@ -43,6 +43,15 @@ class Settings(BaseSettings):
     scene_root: Path | None = Field(
         default=None, description="root that POST /maps scene_path must lie under; unset = off")
     job_workers: int = Field(default=1, ge=1, description="map builds running at once")
+    build_jobs: int = Field(
+        default=1, ge=-1,
+        description="local worker processes of each map build's tasks (scanloc build-map "
+                    "--jobs): 1 = in the job's thread, -1 = one per core")
+    dask_scheduler: str | None = Field(
+        default=None,
+        description="tcp://HOST:PORT of a dask.distributed scheduler whose workers run each "
+                    "map build's tasks (scanloc build-map --scheduler); set, it wins over "
+                    "build_jobs; the map is the same bit for bit either way")
     max_upload_bytes: int = Field(default=2048 * MiB, gt=0, description="largest scene archive")
     max_unpacked_bytes: int = Field(
         default=8192 * MiB, gt=0, description="largest total size of an archive's files")
@@ -93,7 +102,6 @@ class Settings(BaseSettings):
                     "them without a restart; 0 = off (maps change only through this "
                     "process's own jobs)")
 
-
     @field_validator("default_map")
     @classmethod
     def _map_id(cls, v: str) -> str:
@@ -105,6 +113,21 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
         return v if v is not None and v.get_secret_value() else None
+
+    @field_validator("build_jobs")
+    @classmethod
+    def _jobs(cls, v: int) -> int:
+        from core.parallel import check_jobs
+
+        check_jobs(v)  # InvalidInputError is a ValueError
+        return v
+
+    @field_validator("dask_scheduler")
+    @classmethod
+    def _scheduler(cls, v: str | None) -> str | None:
+        from core.parallel import check_scheduler
+
+        return check_scheduler(v)
 
     @field_validator("log_level")
     @classmethod

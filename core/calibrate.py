@@ -33,7 +33,13 @@ from typing import Any
 
 import numpy as np
 
-from core.confidence import GOOD_POSITION_M, GOOD_ROTATION_DEG, Calibration, fit_calibration
+from core.confidence import (
+    GOOD_POSITION_M,
+    GOOD_ROTATION_DEG,
+    Calibration,
+    PoseQuality,
+    fit_calibration,
+)
 from core.errors import InvalidInputError
 from core.features.lift import LiftedFeatures
 from core.geometry import Camera, Pose
@@ -43,6 +49,7 @@ from core.matching.candidates import CandidateIndex
 from core.matching.matcher import DescriptorMatcher, train_matcher
 from core.matching.trainingset import TrainingSet
 from core.metrics import pose_errors
+from core.parallel import Parallel
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "enabled": False,          # paper preset: the heuristic confidence (queries cost ~20 s there)
@@ -65,6 +72,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
 }
 FOREIGN_SEED = 500  # synthetic room seeds used here start at this (bench/ uses >= 1000)
 VIEWS_PER_ROOM = 10
+SAMPLES_PER_TASK = 4  # calibration images localized per task (each task rebuilds the fold map)
 
 Sample = tuple[str, np.ndarray, Camera, Pose | None]  # (kind, BGR image, camera, truth)
 
@@ -99,7 +107,7 @@ def holdout_indices(n: int, cfg: Mapping[str, Any]) -> np.ndarray:
 
 def _fold_matcher(ts: TrainingSet, keep: np.ndarray, desc3d: np.ndarray,
                   final: DescriptorMatcher, matcher_cfg: Mapping[str, Any],
-                  fit_max_samples: int) -> DescriptorMatcher:
+                  fit_max_samples: int, par: Parallel | None = None) -> DescriptorMatcher:
     """The matcher trained without the held-out images, at the full map's hyper-parameters."""
     pos = np.flatnonzero(keep)
     remap = np.full(len(keep), -1, np.int64)
@@ -116,17 +124,17 @@ def _fold_matcher(ts: TrainingSet, keep: np.ndarray, desc3d: np.ndarray,
         "fine": dict(matcher_cfg["fine"]) | {"n_trees": [f["n_trees"]],
                                              "max_splits": [f["max_splits"]],
                                              "positive_weight": [f["positive_weight"]]}}
-    return train_matcher(X, y, ts.pos_desc2d.shape[1], cfg)
+    return train_matcher(X, y, ts.pos_desc2d.shape[1], cfg, par=par)
 
 
 def fold_map(cfg: Mapping[str, Any], hold: np.ndarray, ts: TrainingSet, kp_xyz: np.ndarray,
              desc3d: np.ndarray, final: DescriptorMatcher,
-             views: Sequence[tuple[np.ndarray, np.ndarray]], view_poses: Sequence[Pose]
-             ) -> Map:
+             views: Sequence[tuple[np.ndarray, np.ndarray]], view_poses: Sequence[Pose],
+             par: Parallel | None = None) -> Map:
     """An in-memory map of the training images minus ``hold`` (indices into them)."""
     keep = ~np.isin(ts.pos_image, hold)
     matcher = _fold_matcher(ts, keep, desc3d, final, cfg["matcher"],
-                            int(cfg["calibrate"]["fit_max_samples"]))
+                            int(cfg["calibrate"]["fit_max_samples"]), par)
     cand = None
     if cfg["candidates"]["enabled"]:
         cand = CandidateIndex.build(ts.pos_desc2d[keep], ts.pos_kp3d[keep], cfg["candidates"])
@@ -136,6 +144,34 @@ def fold_map(cfg: Mapping[str, Any], hold: np.ndarray, ts: TrainingSet, kp_xyz: 
         lifted = LiftedFeatures.from_views([views[i] for i in rest], [view_poses[i] for i in rest])
     return Map("calibration-fold", "fold", {"config": dict(cfg)}, kp_xyz, desc3d, matcher,
                cand, lifted)
+
+
+def fold_arrays(fm: Map) -> dict[str, Any]:
+    """The fold map as plain arrays and numbers (what a task receives: no faiss object)."""
+    return {"config": fm.meta["config"], "xyz": fm.xyz, "descriptors": fm.descriptors,
+            "matcher": fm.matcher.arrays(), "report": fm.matcher.report,
+            "candidates": fm.candidates.arrays() if fm.candidates is not None else None,
+            "lifted": fm.lifted.arrays() if fm.lifted is not None else None}
+
+
+def _localize_task(chunk: Sequence[tuple[np.ndarray, Camera]], fold: Mapping[str, Any],
+                   overrides: Mapping[str, Any]
+                   ) -> list[tuple[bool, PoseQuality | None, Pose | None]]:
+    """(success, evidence, pose) of each calibration image of ``chunk`` in the fold map
+    (rebuilt from ``fold_arrays``: the same map in this process or in a worker)."""
+    from core.localize import localize_image
+
+    cand = fold["candidates"]
+    lifted = fold["lifted"]
+    fm = Map("calibration-fold", "fold", {"config": fold["config"]}, fold["xyz"],
+             fold["descriptors"], DescriptorMatcher.from_arrays(fold["matcher"], fold["report"]),
+             CandidateIndex.from_arrays(cand, fold["config"]["candidates"]) if cand else None,
+             LiftedFeatures.from_arrays(lifted) if lifted is not None else None)
+    out = []
+    for img, cam in chunk:
+        res = localize_image(fm, img, cam, overrides)
+        out.append((res.success, res.quality, res.cam_from_world))
+    return out
 
 
 def crop_view(img: np.ndarray, cam: Camera, rng: np.random.Generator, frac: Sequence[float]
@@ -220,11 +256,13 @@ def samples(train: Sequence[SceneImage], hold: np.ndarray, cfg: Mapping[str, Any
 def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingSet,
               kp_xyz: np.ndarray, desc3d: np.ndarray, final: DescriptorMatcher,
               views: Sequence[tuple[np.ndarray, np.ndarray]], view_poses: Sequence[Pose],
-              progress: Callable[[str, float], None] | None = None) -> Calibration:
+              progress: Callable[[str, float], None] | None = None,
+              par: Parallel | None = None) -> Calibration:
     """Fit the map's confidence model (module docstring). Raises InvalidInputError when the
-    scene has too few training images to hold any out, or the samples cannot be fitted."""
-    from core.localize import localize_image
-
+    scene has too few training images to hold any out, or the samples cannot be fitted.
+    ``par`` runs the fold matcher's fit and the localizations, SAMPLES_PER_TASK images a
+    task (default: in this process); the model is the same whichever runs them."""
+    par = par or Parallel()
     say = progress or (lambda stage, frac: None)
     ccfg = cfg["calibrate"]
     check_config(ccfg)
@@ -233,17 +271,22 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
         raise InvalidInputError(f"{len(train)} training images are too few to hold out "
                                 f"{ccfg['min_holdout']} for the calibration")
     say("calibration: fold matcher", 0.0)
-    fm = fold_map(cfg, hold, ts, kp_xyz, desc3d, final, views, view_poses)
+    fm = fold_map(cfg, hold, ts, kp_xyz, desc3d, final, views, view_poses, par)
     todo = list(samples(train, hold, ccfg))
     overrides = {"localize": {"min_confidence": 0.0},
                  "pose": {"min_inliers": int(ccfg["min_inliers"])}}
+    chunks = [[(img, cam) for _, img, cam, _ in todo[j:j + SAMPLES_PER_TASK]]
+              for j in range(0, len(todo), SAMPLES_PER_TASK)]
+    say("calibration: localizing", 0.2)
+    results = []
+    for got in par.imap(_localize_task, chunks, {"fold": fold_arrays(fm),
+                                                 "overrides": overrides}):
+        results.extend(got)
+        say("calibration: localizing", 0.2 + 0.8 * len(results) / len(todo))
     qualities, good, pos_err, rot_err, kinds = [], [], [], [], []
-    for j, (kind, img, cam, truth) in enumerate(todo):
-        say("calibration: localizing", 0.2 + 0.8 * j / len(todo))
-        res = localize_image(fm, img, cam, overrides)
-        pe, re_ = (pose_errors(truth, res.cam_from_world) if truth is not None
-                   else (math.inf, math.inf))
-        qualities.append(res.quality if res.success else None)
+    for (kind, _, _, truth), (success, quality, pose) in zip(todo, results, strict=True):
+        pe, re_ = (pose_errors(truth, pose) if truth is not None else (math.inf, math.inf))
+        qualities.append(quality if success else None)
         good.append(pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG)
         pos_err.append(pe)
         rot_err.append(re_)

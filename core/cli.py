@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -64,10 +65,15 @@ def cmd_build_map(a: argparse.Namespace) -> int:
     prev = (overrides or {}).get("cloud")
     if cloud and (prev is None or isinstance(prev, dict)):  # else the config check refuses it
         overrides = (overrides or {}) | {"cloud": (prev or {}) | cloud}
+    from core.parallel import check_jobs, check_scheduler
+
+    check_jobs(a.jobs)
+    scheduler = check_scheduler(a.scheduler if a.scheduler is not None
+                                else os.environ.get("SCANLOC_DASK_SCHEDULER"))
     from core.mapbuild import build_map
 
     rep = build_map(a.scene, a.out, preset=a.preset, overrides=overrides, work_dir=a.work_dir,
-                    progress=console_progress())
+                    progress=console_progress(), jobs=a.jobs, scheduler=scheduler)
     print(json.dumps(rep.__dict__, default=str))
     return 0
 
@@ -229,6 +235,12 @@ def parser() -> argparse.ArgumentParser:
                    "cloud.voxel_size; default: every point)")
     s.add_argument("--max-points", type=int, help="refuse a (thinned) cloud with more points "
                    "(config cloud.max_points; default 50,000,000)")
+    s.add_argument("--jobs", type=int, default=1, help="local worker processes for the "
+                   "per-image, matcher and calibration tasks (-1: one per core; default 1: "
+                   "in this process); the map is the same bit for bit")
+    s.add_argument("--scheduler", help="run those tasks on a dask.distributed cluster: its "
+                   "scheduler's tcp://HOST:PORT (default: $SCANLOC_DASK_SCHEDULER; wins over "
+                   "--jobs); the workers need scanloc installed")
     s.set_defaults(fn=cmd_build_map)
     s = sub.add_parser("localize", help="localize one image; prints one JSON pose")
     _query_arguments(s)

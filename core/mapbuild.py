@@ -6,6 +6,12 @@ directory (default: a hidden sibling of the output, ``.NAME.work``) keyed by a h
 produces them (options; for the matcher, its training data), so an interrupted build resumes
 where it stopped and a changed option recomputes only the stages it affects.
 The map itself is written atomically (core.io.mapio.save_map).
+
+The stages' independent tasks (per training image, per matcher grid point and sub-forest, per
+calibration images) run through core.parallel: in this process (``jobs=1``), on local worker
+processes (``jobs=N``) or on a dask.distributed cluster (``scheduler``). Tasks are pure (the
+parent reads the inputs and writes the caches) and the map is the same bit for bit whichever
+runs them.
 """
 
 from __future__ import annotations
@@ -14,7 +20,6 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,17 +29,18 @@ import numpy as np
 
 from core.calibrate import calibrate
 from core.confidence import Calibration
-from core.errors import InvalidInputError, SceneFormatError
+from core.errors import ImageDecodeError, InvalidInputError, SceneFormatError
 from core.features.features2d import extract_2d
 from core.features.features3d import extract_3d
 from core.features.lift import LiftedFeatures, correct_view_pose, lift_keypoints, quantize
-from core.geometry import Pose
+from core.geometry import Camera, Pose
 from core.io.mapio import check_map_id, json_default, save_map
 from core.io.preview import make_preview
-from core.io.scenes import PointCloud, SceneImage, load_image, read_scene
+from core.io.scenes import PointCloud, Scene, SceneImage, decode_image, read_scene
 from core.matching.candidates import CandidateIndex
 from core.matching.matcher import DescriptorMatcher, train_matcher
 from core.matching.trainingset import TrainingSet, pairs_for_image, sample_negatives, zbuffer
+from core.parallel import Parallel
 from core.presets import build_config
 
 Progress = Callable[[str, float], None]
@@ -84,13 +90,14 @@ def _store(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
     tmp.replace(path)
 
 
-def _calibration(work: Path, matcher_key: str, cfg: Mapping[str, Any], train: list[SceneImage],
-                 ts: TrainingSet, kp_xyz: np.ndarray, desc3d: np.ndarray,
-                 matcher: DescriptorMatcher, views: list[tuple[np.ndarray, np.ndarray]],
-                 view_poses: list[Pose], say: Progress) -> tuple[Calibration | None, str | None]:
+def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: np.ndarray,
+                 desc3d: np.ndarray, matcher: DescriptorMatcher,
+                 views: list[tuple[np.ndarray, np.ndarray]], view_poses: list[Pose]
+                 ) -> tuple[Calibration | None, str | None]:
     """The map's confidence model (core.calibrate), cached in the work dir; (None, why) when
     the scene cannot be calibrated (too few training images or results to fit); (None, None)
     when the preset does not calibrate."""
+    cfg, work, train, say = ctx.cfg, ctx.work, ctx.train, ctx.say
     if not cfg["calibrate"]["enabled"]:
         return None, None
     query_cfg = {k: cfg[k] for k in ("features2d", "candidates", "pose", "lift", "refine",
@@ -102,7 +109,7 @@ def _calibration(work: Path, matcher_key: str, cfg: Mapping[str, Any], train: li
         return (Calibration.from_dict(doc) if doc else None), str(got["note"]) or None
     try:
         cal, note = calibrate(cfg, train, ts, kp_xyz, desc3d, matcher, views, view_poses,
-                              progress=lambda s, f: say(s, 0.96 + 0.02 * f)), None
+                              progress=lambda s, f: say(s, 0.96 + 0.02 * f), par=ctx.par), None
     except InvalidInputError as e:
         cal, note = None, f"not calibrated, heuristic confidence: {e.message}"
     _store(work / "calibration.npz", key,
@@ -116,13 +123,14 @@ def _calibration(work: Path, matcher_key: str, cfg: Mapping[str, Any], train: li
 class BuildContext:
     """What every stage of one build reads: the merged config, the work directory (stage
     outputs), the training images, the cloud file's identity (path, size, mtime: it keys the
-    caches) and the progress callback."""
+    caches), the progress callback and where the tasks run (entered core.parallel.Parallel)."""
 
     cfg: dict[str, Any]
     work: Path
     train: list[SceneImage]
     cloud_key: tuple[object, ...]
     say: Progress
+    par: Parallel
 
 
 def features3d_stage(ctx: BuildContext, cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, str]:
@@ -141,43 +149,46 @@ def features3d_stage(ctx: BuildContext, cloud: PointCloud) -> tuple[np.ndarray, 
     return kp_xyz, desc3d, k3
 
 
-def image_stage(ctx: BuildContext, i: int, cloud_xyz: np.ndarray, kp_xyz: np.ndarray,
-                pairs_key: str, lift_key: str
-                ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
-    """Training pairs of training image ``i`` and, when the preset refines, its SIFT lifted
-    through the cloud (each cached under the image's file, intrinsics and pose)."""
-    cfg, im = ctx.cfg, ctx.train[i]
-    lift_on = bool(cfg["refine"]["enabled"])
-    view = (im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
-            im.cam_from_world.t.tolist())
-    p_path, p_key = ctx.work / "pairs" / f"{i:06d}.npz", _hash(pairs_key, *view)
-    l_path, l_key = ctx.work / "lift" / f"{i:06d}.npz", _hash(lift_key, *view)
-    got = _cached(p_path, p_key)
-    lifted = _cached(l_path, l_key) if lift_on else None
-    if got is not None and (lifted is not None or not lift_on):
-        return got, lifted
-    f2d = extract_2d(load_image(im.path), cfg["features2d"])
+@dataclass(frozen=True)
+class ImageTask:
+    """One training image's work (``image_task``): its file's bytes, intrinsics and written
+    pose, and which outputs the stage cache lacks (training pairs, lifted SIFT)."""
+
+    file: str
+    data: bytes
+    camera: Camera
+    pose: Pose
+    pairs: bool
+    lift: bool
+
+
+def image_task(task: ImageTask, cloud_xyz: np.ndarray, kp_xyz: np.ndarray,
+               cfg: Mapping[str, Any]
+               ) -> tuple[dict[str, np.ndarray] | None, dict[str, np.ndarray] | None]:
+    """The training pairs and the SIFT lifted through the cloud (xyz (N, 3) m) of one training
+    image, those ``task`` asks for (else None); reads and writes no file (a worker's task)."""
+    try:
+        f2d = extract_2d(decode_image(task.data), cfg["features2d"])
+    except ImageDecodeError as e:
+        raise SceneFormatError(f"training image {task.file}: {e.message}") from e
+    cam, pose = task.camera, task.pose
     # one z-buffer of the cloud at the written pose serves the pairs and the lifting
-    depth = zbuffer(im.camera.K, im.cam_from_world, cloud_xyz, im.camera.width,
-                    im.camera.height)
-    pr = None
-    if got is None:
-        pr = pairs_for_image(im.camera, im.cam_from_world, cloud_xyz, kp_xyz, f2d.keypoints,
-                             cfg["trainingset"], depth)
+    depth = zbuffer(cam.K, pose, cloud_xyz, cam.width, cam.height)
+    pr = got = lifted = None
+    if task.pairs:
+        pr = pairs_for_image(cam, pose, cloud_xyz, kp_xyz, f2d.keypoints, cfg["trainingset"],
+                             depth)
         got = {"desc2d": f2d.descriptors[pr.kp2d].astype(np.float32), "kp3d": pr.kp3d}
-        _store(p_path, p_key, got)
-    if lift_on and lifted is None:
-        pose = im.cam_from_world
+    if task.lift:
         if cfg["lift"]["correct_poses"]:
-            pr = pr or pairs_for_image(im.camera, pose, cloud_xyz, kp_xyz, f2d.keypoints,
+            pr = pr or pairs_for_image(cam, pose, cloud_xyz, kp_xyz, f2d.keypoints,
                                        cfg["trainingset"], depth)
-            pose = correct_view_pose(im.camera, pose, f2d.keypoints[pr.kp2d], kp_xyz[pr.kp3d],
+            pose = correct_view_pose(cam, pose, f2d.keypoints[pr.kp2d], kp_xyz[pr.kp3d],
                                      cfg["lift"])
-        idx, xyz = lift_keypoints(im.camera, pose, cloud_xyz, f2d.keypoints, cfg["lift"],
-                                  depth if pose is im.cam_from_world else None)
+        idx, xyz = lift_keypoints(cam, pose, cloud_xyz, f2d.keypoints, cfg["lift"],
+                                  depth if pose is task.pose else None)
         lifted = {"xyz": xyz, "descriptors": quantize(f2d.descriptors[idx]), "R": pose.R,
                   "t": pose.t}
-        _store(l_path, l_key, lifted)
     return got, lifted
 
 
@@ -199,24 +210,46 @@ def trainingset_stage(ctx: BuildContext, cloud_xyz: np.ndarray, kp_xyz: np.ndarr
     tcfg = cfg["trainingset"]  # only these options shape the positives (negatives come later)
     pairs_key = _hash(k3, cfg["features2d"], tcfg["alpha_px"], tcfg["tau_px"], tcfg["phi_m"])
     lift_key = _hash(ctx.cloud_key, cfg["features2d"], cfg["lift"])
+    lift_on = bool(cfg["refine"]["enabled"])
     (ctx.work / "pairs").mkdir(exist_ok=True)
     (ctx.work / "lift").mkdir(exist_ok=True)
+    # each image's outputs are cached under its file, intrinsics and pose
+    keys = []
+    for i, im in enumerate(ctx.train):
+        view = (im.file, im.camera.K.tolist(), im.cam_from_world.R.tolist(),
+                im.cam_from_world.t.tolist())
+        keys.append((ctx.work / "pairs" / f"{i:06d}.npz", _hash(pairs_key, *view),
+                     ctx.work / "lift" / f"{i:06d}.npz", _hash(lift_key, *view)))
+    cached = [(_cached(pp, pk), _cached(lp, lk) if lift_on else None)
+              for pp, pk, lp, lk in keys]
+    todo = [i for i, (got, lifted) in enumerate(cached)
+            if got is None or (lifted is None and lift_on)]
+    computed = ctx.par.imap(image_task, (_image_task(ctx.train[i], cached[i], lift_on)
+                                         for i in todo),
+                            {"cloud_xyz": cloud_xyz, "kp_xyz": kp_xyz, "cfg": cfg},
+                            threads=2)  # in-process: SIFT and the z-buffer release the GIL
     descs, kp3s, imgs = [], [], []
     views: list[tuple[np.ndarray, np.ndarray]] = []
     view_poses: list[Pose] = []
     n = len(ctx.train)
-    # SIFT and the z-buffer release the GIL for most of their time: two threads suffice
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        outputs = pool.map(lambda i: image_stage(ctx, i, cloud_xyz, kp_xyz, pairs_key,
-                                                 lift_key), range(n))
-        for i, (got, lifted) in enumerate(outputs):
-            ctx.say("training pairs", 0.3 + 0.4 * i / n)
-            descs.append(got["desc2d"])
-            kp3s.append(got["kp3d"])
-            imgs.append(np.full(len(got["kp3d"]), i, np.int64))
-            if lifted is not None:
-                views.append((lifted["xyz"], lifted["descriptors"]))
-                view_poses.append(Pose(lifted["R"], lifted["t"]))
+    for i, (got, lifted) in enumerate(cached):
+        ctx.say("training pairs", 0.3 + 0.4 * i / n)
+        if got is None or (lifted is None and lift_on):
+            new_got, new_lifted = next(computed)  # a task computes what the cache lacks
+            if got is None and new_got is not None:
+                got = new_got
+                _store(keys[i][0], keys[i][1], got)
+            if lifted is None and new_lifted is not None:
+                lifted = new_lifted
+                _store(keys[i][2], keys[i][3], lifted)
+        if got is None:
+            raise RuntimeError(f"no training pairs for image {i}")  # never
+        descs.append(got["desc2d"])
+        kp3s.append(got["kp3d"])
+        imgs.append(np.full(len(got["kp3d"]), i, np.int64))
+        if lifted is not None:
+            views.append((lifted["xyz"], lifted["descriptors"]))
+            view_poses.append(Pose(lifted["R"], lifted["t"]))
     pos_desc2d = np.concatenate(descs) if descs else np.zeros((0, 128), np.float32)
     pos_kp3d = np.concatenate(kp3s).astype(np.int64)
     if len(pos_kp3d) < 20:
@@ -225,6 +258,16 @@ def trainingset_stage(ctx: BuildContext, cloud_xyz: np.ndarray, kp_xyz: np.ndarr
     neg_pos, neg_kp3d = sample_negatives(pos_kp3d, pos_desc2d, kp_xyz, desc3d, tcfg)
     ts = TrainingSet(pos_desc2d, pos_kp3d, np.concatenate(imgs), neg_pos, neg_kp3d)
     return ImageOutputs(ts, views, view_poses)
+
+
+def _image_task(im: SceneImage, cached: tuple[object, object], lift_on: bool) -> ImageTask:
+    """The task of a training image whose cached outputs are ``cached`` (pairs, lifted)."""
+    try:
+        data = im.path.read_bytes()
+    except OSError as e:
+        raise SceneFormatError(f"cannot read image {im.path}: {e}") from e
+    return ImageTask(im.file, data, im.camera, im.cam_from_world, cached[0] is None,
+                     lift_on and cached[1] is None)
 
 
 def matcher_stage(ctx: BuildContext, ts: TrainingSet, desc3d: np.ndarray
@@ -238,7 +281,7 @@ def matcher_stage(ctx: BuildContext, ts: TrainingSet, desc3d: np.ndarray
         return DescriptorMatcher.from_arrays(got, json.loads(str(got["report"]))), km
     X, y = ts.pairs(desc3d)
     matcher = train_matcher(X, y, ts.pos_desc2d.shape[1], ctx.cfg["matcher"],
-                            progress=lambda s, f: ctx.say(s, 0.7 + 0.25 * f))
+                            progress=lambda s, f: ctx.say(s, 0.7 + 0.25 * f), par=ctx.par)
     del X, y
     report = json.dumps(matcher.report, default=json_default)
     _store(ctx.work / "matcher.npz", km, matcher.arrays() | {"report": np.array(report)})
@@ -277,17 +320,29 @@ class _Stopwatch:
 
 def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
               overrides: Mapping[str, Any] | None = None, work_dir: str | Path | None = None,
-              progress: Progress | None = None) -> BuildReport:
+              progress: Progress | None = None, jobs: int = 1,
+              scheduler: str | None = None) -> BuildReport:
     """Build a map from the scene's ``train`` split into ``out_dir`` (replaced atomically):
-    one function per stage, each output cached in the work directory."""
-    say = progress or (lambda stage, frac: None)
+    one function per stage, each output cached in the work directory. ``jobs``: local worker
+    processes for the stages' tasks (1: this process); ``scheduler``: a dask.distributed
+    scheduler address (tcp://HOST:PORT) whose workers run them instead. The map is the same
+    bit for bit (map.json ``files`` checksums) whichever runs them."""
+    par = Parallel(jobs, scheduler)  # bad values fail before any work
     out_dir = Path(out_dir)
     check_map_id(out_dir.name)
     cfg = build_config(preset, overrides)
     scene = read_scene(scene_dir)
-    train = scene.split("train")
-    if not train:
+    if not scene.split("train"):
         raise SceneFormatError("the scene has no images in the 'train' split")
+    with par:
+        return _build(scene, scene_dir, out_dir, preset, cfg, work_dir, progress, par)
+
+
+def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
+           cfg: dict[str, Any], work_dir: str | Path | None, progress: Progress | None,
+           par: Parallel) -> BuildReport:
+    say = progress or (lambda stage, frac: None)
+    train = scene.split("train")
     work = Path(work_dir) if work_dir else out_dir.parent / f".{out_dir.name}.work"
     work.mkdir(parents=True, exist_ok=True)
     t_all, clock = time.perf_counter(), _Stopwatch()
@@ -297,7 +352,7 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
     # thinning on load changes every point: its voxel size is in the key too
     thin = (cfg["cloud"]["voxel_size"],) if cfg["cloud"]["voxel_size"] is not None else ()
     ctx = BuildContext(cfg, work, train, (str(scene.cloud_path.resolve()), st.st_size,
-                                          st.st_mtime_ns, *shifted, *thin), say)
+                                          st.st_mtime_ns, *shifted, *thin), say, par)
     with clock("features3d"):
         say("loading cloud", 0.0)
         cloud = scene.load_cloud(voxel_size=cfg["cloud"]["voxel_size"],
@@ -313,8 +368,8 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
     with clock("candidates"):
         cand = candidates_stage(ctx, ts)
     with clock("calibrate"):
-        calibration, cal_note = _calibration(work, km, cfg, train, ts, kp_xyz, desc3d, matcher,
-                                             out.views, out.view_poses, say)
+        calibration, cal_note = _calibration(ctx, km, ts, kp_xyz, desc3d, matcher, out.views,
+                                             out.view_poses)
     with clock("preview"):
         preview = preview_stage(ctx, cloud)
     say("writing map", 0.98)

@@ -134,5 +134,14 @@ def _make_index(desc: np.ndarray, cfg: Mapping[str, Any]) -> Any:
         index.hnsw.efSearch = int(cfg["ef_search"])
     else:
         raise InvalidInputError(f"candidates.index must be 'hnsw' or 'flat', got {cfg['index']}")
-    index.add(desc)
+    # HNSW insertion on several OpenMP threads links the graph in the order the threads happen
+    # to reach each node: not reproducible. One thread (for this calling thread only: the
+    # OpenMP thread count is a per-thread setting, concurrent searches keep theirs), so that
+    # a map is the same bit for bit on every build (core.parallel).
+    threads = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    try:
+        index.add(desc)
+    finally:
+        faiss.omp_set_num_threads(threads)
     return index

@@ -22,6 +22,7 @@ import numpy as np
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.matching.trees import TreeEnsemble
+from core.parallel import Parallel
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "val_fraction": 0.2,           # the paper's 8:2 split for the grid search
@@ -136,15 +137,73 @@ def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.
     return np.sort(np.concatenate(idx))
 
 
-def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
-                  config: Mapping[str, Any] | None = None,
-                  progress: Callable[[str, float], None] | None = None) -> DescriptorMatcher:
-    """Grid search on an 8:2 split, then final fit of both stages on all data.
+# The final forest is fitted in tasks of this many trees (the last may have fewer): trees
+# [a, b) of the forest are those RandomForestClassifier(n_estimators=b, random_state=seed)
+# adds to a warm start of a trees, which are the forest's own trees a..b-1 (scikit-learn's
+# warm start draws the earlier trees' seeds first). So the trees are the forest's, the same
+# whether the tasks run in one process or on a cluster, and whatever this number.
+TREES_PER_TASK = 4
 
-    X: (M, dim2d + dim3d) float32 rows; y: (M,) labels in {0, 1}."""
+
+def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None) -> Any:
+    """A fresh scikit-learn estimator: ("tree", max_splits, positive_weight, seed) or
+    ("forest", n_trees, max_splits, positive_weight, seed[, first tree of the task])."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
 
+    if spec[0] == "tree":
+        _, splits, w, seed = spec
+        return DecisionTreeClassifier(criterion="gini", max_leaf_nodes=int(splits) + 1,
+                                      class_weight={0: 1.0, 1: float(w)}, random_state=seed)
+    nt, splits, w, seed = spec[1:5]
+    fc = cfg["fine"]
+    return RandomForestClassifier(
+        n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
+        class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
+        min_samples_leaf=int(fc["min_samples_leaf"]), n_jobs=n_jobs, random_state=seed)
+
+
+def _grid_task(spec: tuple[Any, ...], X_tr: np.ndarray, y_tr: np.ndarray, X_va: np.ndarray,
+               y_va: np.ndarray, cfg: Mapping[str, Any], n_jobs: int | None
+               ) -> tuple[float, float, float]:
+    """One grid point: fit on the training part, (F-beta, precision, recall) on the
+    validation part (F2 for the coarse tree, F0.5 for the forest)."""
+    m = _estimator(spec, cfg, n_jobs).fit(X_tr, y_tr)
+    if spec[0] == "tree":
+        return _fbeta(y_va, m.predict(X_va) == 1, 2.0)
+    return _fbeta(y_va, m.predict_proba(X_va)[:, 1] > 0.5, 0.5)
+
+
+def _fit_task(spec: tuple[Any, ...], X: np.ndarray, y: np.ndarray, cfg: Mapping[str, Any],
+              n_jobs: int | None) -> list[Any]:
+    """The fitted trees of one final-fit task: the coarse tree, or trees [a, b) of the forest
+    for spec ("forest", b, max_splits, positive_weight, seed, a) (TREES_PER_TASK)."""
+    m = _estimator(spec, cfg, n_jobs)
+    if spec[0] == "tree":
+        return [m.fit(X, y)]
+    first = int(spec[5]) if len(spec) > 5 else 0
+    if first:
+        m.set_params(warm_start=True)
+        m.estimators_ = [None] * first  # stands for the trees before: only their count is read
+    m.fit(X, y)
+    return list(m.estimators_[first:])
+
+
+def forest_specs(n_trees: int, splits: int, w: float, seed: int) -> list[tuple[Any, ...]]:
+    """The final forest's tasks (TREES_PER_TASK trees each, the last the rest)."""
+    return [("forest", min(a + TREES_PER_TASK, n_trees), splits, w, seed, a)
+            for a in range(0, n_trees, TREES_PER_TASK)]
+
+
+def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
+                  config: Mapping[str, Any] | None = None,
+                  progress: Callable[[str, float], None] | None = None,
+                  par: Parallel | None = None) -> DescriptorMatcher:
+    """Grid search on an 8:2 split, then final fit of both stages on all data. ``par``
+    runs the grid points and the final fit's tasks (default: in this process); the matcher
+    is the same whichever runs them.
+
+    X: (M, dim2d + dim3d) float32 rows; y: (M,) labels in {0, 1}."""
     cfg = merge_config(DEFAULT_CONFIG, config, "matcher")
     X = np.asarray(X, np.float32)
     y = np.asarray(y).astype(np.int8)
@@ -152,6 +211,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
         raise InvalidInputError("X must be (M, dim2d + dim3d) with one label per row")
     if y.min() == y.max():
         raise InvalidInputError("training pairs need both positives and negatives")
+    par = par or Parallel()
     rng = np.random.default_rng(int(cfg["seed"]))
     say = progress or (lambda stage, frac: None)
     t0 = time.perf_counter()
@@ -160,59 +220,56 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     perm = rng.permutation(g)
     n_val = max(1, int(len(perm) * float(cfg["val_fraction"])))
     va, tr = perm[:n_val], perm[n_val:]
-    seed, n_jobs = int(cfg["seed"]), int(cfg["n_jobs"])
-
-    def tree(splits: int, w: float) -> DecisionTreeClassifier:
-        return DecisionTreeClassifier(criterion="gini", max_leaf_nodes=int(splits) + 1,
-                                      class_weight={0: 1.0, 1: float(w)}, random_state=seed)
-
-    def forest(nt: int, splits: int, w: float) -> RandomForestClassifier:
-        fc = cfg["fine"]
-        return RandomForestClassifier(
-            n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
-            class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
-            min_samples_leaf=int(fc["min_samples_leaf"]), n_jobs=n_jobs, random_state=seed)
+    seed = int(cfg["seed"])
+    # scikit-learn's own threads in this process; one thread per task in a worker
+    n_jobs = int(cfg["n_jobs"]) if par.in_process else 1
 
     grid_c = list(itertools.product(cfg["coarse"]["max_splits"], cfg["coarse"]["positive_weight"]))
     grid_f = list(itertools.product(cfg["fine"]["n_trees"], cfg["fine"]["max_splits"],
                                     cfg["fine"]["positive_weight"]))
-    total = len(grid_c) + len(grid_f) + 2
-    step = 0
-    results_c = []
     # a one-point grid has nothing to choose: no validation fit (the calibration's fold matcher)
-    for splits, w in grid_c if len(grid_c) > 1 else []:
-        say("matcher: coarse grid", step / total)
-        m = tree(splits, w).fit(X[tr], y[tr])
-        f, pr, rc = _fbeta(y[va], m.predict(X[va]) == 1, 2.0)
-        results_c.append({"max_splits": splits, "positive_weight": w, "f2": f,
-                          "precision": pr, "recall": rc})
-        step += 1
+    specs = ([("tree", s, w, seed) for s, w in grid_c] if len(grid_c) > 1 else []) + \
+        ([("forest", nt, s, w, seed) for nt, s, w in grid_f] if len(grid_f) > 1 else [])
+    total = len(specs) + 2
+    results_c, results_f = [], []
+    if specs:
+        say("matcher: grid", 0.0)
+        shared = {"X_tr": X[tr], "y_tr": y[tr], "X_va": X[va], "y_va": y[va], "cfg": cfg,
+                  "n_jobs": n_jobs}
+        for step, (spec, (f, pr, rc)) in enumerate(zip(
+                specs, par.imap(_grid_task, specs, shared), strict=True)):
+            say("matcher: grid", (step + 1) / total)
+            if spec[0] == "tree":
+                results_c.append({"max_splits": spec[1], "positive_weight": spec[2], "f2": f,
+                                  "precision": pr, "recall": rc})
+            else:
+                results_f.append({"n_trees": spec[1], "max_splits": spec[2],
+                                  "positive_weight": spec[3], "f05": f, "precision": pr,
+                                  "recall": rc})
+        del shared
     best_c = (max(results_c, key=lambda r: r["f2"]) if results_c else
               {"max_splits": grid_c[0][0], "positive_weight": grid_c[0][1]})
-    results_f = []
-    for nt, splits, w in grid_f if len(grid_f) > 1 else []:
-        say("matcher: fine grid", step / total)
-        m = forest(nt, splits, w).fit(X[tr], y[tr])
-        f, pr, rc = _fbeta(y[va], m.predict_proba(X[va])[:, 1] > 0.5, 0.5)
-        results_f.append({"n_trees": nt, "max_splits": splits, "positive_weight": w,
-                          "f05": f, "precision": pr, "recall": rc})
-        step += 1
     best_f = (max(results_f, key=lambda r: r["f05"]) if results_f else
               {"n_trees": grid_f[0][0], "max_splits": grid_f[0][1],
                "positive_weight": grid_f[0][2]})
+    search_seconds = time.perf_counter() - t0
 
     fit = _subsample(len(X), int(cfg["fit_max_samples"]), y, rng)
-    say("matcher: final coarse fit", step / total)
-    coarse = tree(best_c["max_splits"], best_c["positive_weight"]).fit(X[fit], y[fit])
-    say("matcher: final fine fit", (step + 1) / total)
-    fine = forest(best_f["n_trees"], best_f["max_splits"], best_f["positive_weight"]
-                  ).fit(X[fit], y[fit])
+    say("matcher: final fit", len(specs) / total)
+    final = [("tree", best_c["max_splits"], best_c["positive_weight"], seed),
+             *forest_specs(int(best_f["n_trees"]), best_f["max_splits"],
+                           best_f["positive_weight"], seed)]
+    full = len(fit) == len(X)  # every row, in order: no copy
+    trees = par.map(_fit_task, final, {"X": X if full else X[fit], "y": y if full else y[fit],
+                                       "cfg": cfg, "n_jobs": n_jobs})
     report = {
         "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),
         "grid_rows": len(g), "coarse_grid": results_c, "fine_grid": results_f,
         "coarse": best_c, "fine": best_f, "train_seconds": time.perf_counter() - t0,
+        "search_seconds": search_seconds,
     }
     say("matcher: done", 1.0)
-    return DescriptorMatcher(TreeEnsemble.from_sklearn([coarse], X.shape[1]),
-                             TreeEnsemble.from_sklearn(fine.estimators_, X.shape[1]),
+    return DescriptorMatcher(TreeEnsemble.from_sklearn(trees[0], X.shape[1]),
+                             TreeEnsemble.from_sklearn([t for ts in trees[1:] for t in ts],
+                                                       X.shape[1]),
                              dim2d, X.shape[1] - dim2d, report)
