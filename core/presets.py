@@ -18,7 +18,7 @@ from core.config import merge_config
 from core.errors import InvalidInputError
 from core.features import features2d, features3d, lift
 from core.io import clouds
-from core.matching import candidates, matcher, trainingset
+from core.matching import candidates, matcher, search, trainingset
 from core.pose import estimate as pose
 from core.pose import refine
 
@@ -49,7 +49,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "fast": {
         "features3d": _DENSE_SIFT3D,
         "trainingset": {"hard_negatives_per_positive": 2},
+        # successive halving over the same grid (core.matching.search): on the 7-Scenes dev,
+        # mirrored and validation scenes it picks the grid's points (matcher.npz bitwise the
+        # same) with the search 3.8x shorter (47-52 s vs 180-348 s, measured)
         "matcher": {
+            "search": "halving",
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
         },
         # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
@@ -97,4 +101,5 @@ def build_config(preset: str = "paper", overrides: Mapping[str, Any] | None = No
     cfg = merge_config(cfg, overrides, "config")
     localize_config.check_config(cfg["localize"])
     clouds.check_config(cfg["cloud"])
+    search.check_config(cfg["matcher"])
     return cfg

@@ -3,7 +3,9 @@
 random forest; both Gini. Hyper-parameters (class weight = classification cost, maximum
 splits = max leaf nodes - 1, number of trees) are chosen by grid search on an 8:2 split:
 the coarse tree by F2 (it is a recall-oriented filter), the forest by F0.5 (tuned for
-precision, as the paper's fine matcher). The final fit uses all data.
+precision, as the paper's fine matcher). The final fit uses all data. ``search: "halving"``
+searches the same grid on the same split with fewer fits (core.matching.search: one tree or
+forest per positive weight scores every size, weights eliminated on a third of the rows).
 
 Stored as plain arrays (core.matching.trees.TreeEnsemble, .npz loaded with allow_pickle=False):
 loading a map never unpickles code, unlike joblib/pickle of the sklearn objects.
@@ -21,6 +23,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError
+from core.matching import search
 from core.matching.trees import TreeEnsemble
 from core.parallel import Parallel
 
@@ -28,6 +31,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "val_fraction": 0.2,           # the paper's 8:2 split for the grid search
     "grid_max_samples": 120_000,   # rows used for the grid search (subsampled, stratified)
     "fit_max_samples": 600_000,    # rows used for the final fit on all data (cap for memory)
+    # "grid": every grid point fitted on the 8:2 split; "halving": successive halving over the
+    # same grid and split, one fit per positive weight scoring every size (core.matching.search)
+    "search": "grid",
+    "halving": {"eta": 3, "min_rows": 10_000},  # keep 1/eta per rung; at least min_rows rows
     "coarse": {
         "max_splits": [255, 1023, 4095],      # grid: max splits (leaves - 1)
         "positive_weight": [1.0, 4.0, 16.0],  # grid: cost of missing a positive
@@ -205,6 +212,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
 
     X: (M, dim2d + dim3d) float32 rows; y: (M,) labels in {0, 1}."""
     cfg = merge_config(DEFAULT_CONFIG, config, "matcher")
+    search.check_config(cfg)
     X = np.asarray(X, np.float32)
     y = np.asarray(y).astype(np.int8)
     if X.ndim != 2 or len(X) != len(y) or not 0 < dim2d < X.shape[1]:
@@ -230,6 +238,8 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     # a one-point grid has nothing to choose: no validation fit (the calibration's fold matcher)
     specs = ([("tree", s, w, seed) for s, w in grid_c] if len(grid_c) > 1 else []) + \
         ([("forest", nt, s, w, seed) for nt, s, w in grid_f] if len(grid_f) > 1 else [])
+    if cfg["search"] == "halving":  # the same grid, searched by core.matching.search
+        specs = []
     total = len(specs) + 2
     results_c, results_f = [], []
     if specs:
@@ -252,6 +262,9 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     best_f = (max(results_f, key=lambda r: r["f05"]) if results_f else
               {"n_trees": grid_f[0][0], "max_splits": grid_f[0][1],
                "positive_weight": grid_f[0][2]})
+    if cfg["search"] == "halving":
+        results_c, results_f, best_c, best_f = search.halving_search(
+            X, y, tr, va, grid_c, grid_f, cfg, par, n_jobs, say)
     search_seconds = time.perf_counter() - t0
 
     fit = _subsample(len(X), int(cfg["fit_max_samples"]), y, rng)
@@ -266,7 +279,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
         "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),
         "grid_rows": len(g), "coarse_grid": results_c, "fine_grid": results_f,
         "coarse": best_c, "fine": best_f, "train_seconds": time.perf_counter() - t0,
-        "search_seconds": search_seconds,
+        "search": cfg["search"], "search_seconds": search_seconds,
     }
     say("matcher: done", 1.0)
     return DescriptorMatcher(TreeEnsemble.from_sklearn(trees[0], X.shape[1]),
