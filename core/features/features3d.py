@@ -68,6 +68,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "gradient_radius": 0.03,  # m; intensity-gradient fit radius (<= 30 nearest points)
     },
     "max_keypoints": 30000,      # strongest kept (0 = all)
+    "tile_m": None,              # m; None = whole cloud at once; else cubic tiles of this edge
+                                 # with a margin (core.features.tiles): same keypoints and
+                                 # descriptors, memory bounded by the tile
 }
 
 _K_LOCAL = 64        # cap for extremum / Harris neighbourhoods
@@ -122,6 +125,11 @@ def _config(config: Mapping[str, Any] | None) -> dict[str, Any]:
     mk = cfg["max_keypoints"]
     if isinstance(mk, bool) or not isinstance(mk, int) or mk < 0:
         raise InvalidInputError("features3d.max_keypoints must be an integer >= 0")
+    tm = cfg["tile_m"]
+    if tm is not None and (isinstance(tm, bool) or not isinstance(tm, int | float)
+                           or not 0 < tm < np.inf):
+        raise InvalidInputError("features3d.tile_m must be null (off) or a positive number "
+                                "of metres")
     if cfg["detector"] not in ("sift3d", "harris3d"):
         raise InvalidInputError("features3d.detector must be 'sift3d' or 'harris3d'")
     if s["channel"] not in ("intensity", "curvature", "both"):
@@ -201,20 +209,34 @@ def _extrema(tree: cKDTree, ctr: np.ndarray, dog: np.ndarray, s: int, radius: fl
     return np.concatenate(keep) if keep else np.zeros(0, np.int64)
 
 
+def octave_grids(sc: Mapping[str, Any], voxel: float) -> list[tuple[float, np.ndarray]]:
+    """Per octave of the 3D-SIFT scale space: (cell edge h metres, sigmas (n + 3,) metres)."""
+    n = int(sc["n_scales_per_octave"])
+    first = max(float(sc["min_scale"]), voxel)  # finer scales than the voxels mean nothing
+    return [(max(voxel, first / 2.0) * 2.0 ** o,
+             first * 2.0 ** o * 2.0 ** ((np.arange(n + 3) - 1.0) / n))
+            for o in range(int(sc["n_octaves"]))]
+
+
 def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxel: float,
-                 sc: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """3D-SIFT: (positions (K, 3), scale (K,), |DoG| (K,), |DoG| / threshold (K,))."""
+                 sc: Mapping[str, Any], n_octaves: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """3D-SIFT: (positions (K, 3), scale (K,), |DoG| (K,), |DoG| / threshold (K,), key (K, 6)
+    int64). Rows are in the order of key = (octave, channel, level, cell index x, y, z in the
+    world grid of edge h). n_octaves: how many octaves to run (a tile of a cloud is told the
+    whole cloud's); None = as PCL, stop at the first octave with fewer than 25 cells."""
     n = int(sc["n_scales_per_octave"])
     vals = np.column_stack([v for v, _ in channels])
-    first = max(float(sc["min_scale"]), voxel)  # finer scales than the voxels mean nothing
-    found: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-    for o in range(int(sc["n_octaves"])):
-        base, h = first * 2.0 ** o, max(voxel, first / 2.0) * 2.0 ** o
+    found: list[tuple[np.ndarray, ...]] = []
+    for o, (h, sigmas) in enumerate(octave_grids(sc, voxel)):
         inv, cnt = scalespace.cells(xyz, h)
-        if cnt.size < 25:  # as PCL: stop when the octave has too few points
+        if n_octaves is None and cnt.size < 25:  # as PCL: stop when too few points
             break
+        if n_octaves is not None and o >= n_octaves:
+            break
+        member = np.empty(cnt.size, np.int64)
+        member[inv] = np.arange(len(inv))  # one point of each cell: its world cell index
         ctr = scalespace.cell_sums(inv, cnt.size, xyz) / cnt[:, None]
-        sigmas = base * 2.0 ** ((np.arange(n + 3) - 1.0) / n)
         level = scalespace.smooth_points(ctr / h, cnt, scalespace.cell_sums(inv, cnt.size, vals),
                                          sigmas / h)
         dog = np.diff(level, axis=0)
@@ -225,12 +247,15 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
                 idx = idx[_verify(tree, ctr, dog[s, :, ch], idx, float(sigmas[s]),
                                   float(sc["max_border_offset"]), float(sc["edge_ratio"]))]
                 resp = np.abs(dog[s, idx, ch]).astype(np.float64)
+                key = np.column_stack([np.tile([o, ch, s], (len(idx), 1)),
+                                       np.floor(xyz[member[idx]] / h).astype(np.int64)])
                 found.append((ctr[idx], np.full(len(idx), sigmas[s]), resp,
-                              resp / max(thr, 1e-12)))
+                              resp / max(thr, 1e-12), key))
     if not found:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0)
-    p, sc_, r, score = (np.concatenate(a) for a in zip(*found, strict=True))
-    return p, sc_, r, score
+        return (np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0),
+                np.zeros((0, 6), np.int64))
+    p, sc_, r, score, key = (np.concatenate(a) for a in zip(*found, strict=True))
+    return p, sc_, r, score, key
 
 
 def _detect_harris(xyz: np.ndarray, normals: np.ndarray,
@@ -259,16 +284,35 @@ def _local_max(xyz: np.ndarray, score: np.ndarray, radius: float) -> np.ndarray:
     return keep
 
 
-def _detect(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
-            cfg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Keypoints of a voxelised cloud: (xyz (K, 3), scale (K,), response (K,)), best first."""
+@dataclass(frozen=True)
+class Candidates:
+    """Keypoints of a voxelised cloud before the strongest-first sort and cap, in detection
+    order. xyz (K, 3) metres (voxel centroids), voxel (K,) int64 index of that voxel, scale
+    (K,) and response (K,) float64, score (K,) float64 (the sort key, larger first), key (K, C)
+    int64: detection order is the lexicographic order of key (SIFT: octave, channel, level,
+    world cell; Harris: C = 0, the order of the voxels)."""
+
+    xyz: np.ndarray
+    voxel: np.ndarray
+    scale: np.ndarray
+    response: np.ndarray
+    score: np.ndarray
+    key: np.ndarray
+
+
+def candidates(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
+               cfg: Mapping[str, Any], n_octaves: int | None = None) -> Candidates:
+    """Keypoints of a voxelised cloud (xyz (M, 3), intensity (M,), normals (M, 3), curvature
+    (M,)) after non-maximum suppression, unsorted (``Candidates``); cfg a checked features3d
+    config; n_octaves as ``_detect_sift``."""
     vox = float(cfg["voxel_size"])
     if cfg["detector"] == "harris3d":
         hc = cfg["harris3d"]
         idx, resp = _detect_harris(xyz, normals, hc)
         keep = _local_max(xyz[idx], resp, float(hc["nms_radius"]))
-        pts, resp, score = xyz[idx[keep]], resp[keep], resp[keep]
-        scale = np.full(len(pts), float(hc["radius"]))
+        vidx, resp = idx[keep], resp[keep]
+        return Candidates(xyz[vidx], vidx, np.full(len(vidx), float(hc["radius"])), resp, resp,
+                          np.zeros((len(vidx), 0), np.int64))
     else:
         sc = cfg["sift3d"]
         channels = []
@@ -276,15 +320,32 @@ def _detect(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.nd
             channels.append((inten, float(sc["min_contrast"])))
         if sc["channel"] in ("curvature", "both"):
             channels.append((curv, float(sc["min_contrast_curvature"])))
-        pts, scale, resp, score = _detect_sift(xyz, channels, vox, sc)
+        pts, scale, resp, score, key = _detect_sift(xyz, channels, vox, sc, n_octaves)
+        vidx = np.zeros(0, np.int64)
         if len(pts):  # octave centroids -> nearest cloud point, then merge duplicates
-            pts = xyz[cKDTree(xyz).query(pts, workers=-1)[1]]
-        keep = _local_max(pts, score, _DEDUPE * vox)
-        pts, scale, resp, score = pts[keep], scale[keep], resp[keep], score[keep]
-    order = np.argsort(-score, kind="stable")
+            vidx = _nearest(xyz, pts)
+        keep = _local_max(xyz[vidx], score, _DEDUPE * vox)
+        vidx = vidx[keep]
+        return Candidates(xyz[vidx], vidx, scale[keep], resp[keep], score[keep], key[keep])
+
+
+def _nearest(xyz: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Index (Q,) of the nearest point of xyz (M, 3) to each q (Q, 3); among equidistant ones
+    (lattice-like clouds) the lowest index, i.e. the first in world voxel order, so that a
+    tile of the cloud picks the same point as the whole cloud."""
+    d, j = cKDTree(xyz).query(q, k=min(16, len(xyz)), workers=-1)
+    d, j = d.reshape(len(q), -1), j.reshape(len(q), -1)
+    return np.where(d == d[:, :1], j, len(xyz)).min(axis=1).astype(np.int64)
+
+
+def _detect(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
+            cfg: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keypoints of a voxelised cloud: (xyz (K, 3), scale (K,), response (K,)), best first."""
+    c = candidates(xyz, inten, normals, curv, cfg)
+    order = np.argsort(-c.score, kind="stable")
     if cfg["max_keypoints"]:
         order = order[:int(cfg["max_keypoints"])]
-    return pts[order], scale[order].astype(np.float32), resp[order].astype(np.float32)
+    return c.xyz[order], c.scale[order].astype(np.float32), c.response[order].astype(np.float32)
 
 
 def detect_keypoints(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None
@@ -311,13 +372,18 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
 def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None,
                progress: Callable[[str, float], None] | None = None) -> Keypoints3D:
     """Full pipeline on a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8): voxel
-    downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``).
+    downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``);
+    with config "tile_m" set, tile by tile (``core.features.tiles``), same result.
     ``progress(stage, fraction in [0, 1])`` is called between stages."""
     def say(stage: str, frac: float) -> None:
         if progress is not None:
             progress(stage, frac)
 
     cfg = _config(config)
+    if cfg["tile_m"] is not None:
+        from core.features.tiles import extract_3d_tiled  # imports this module
+
+        return extract_3d_tiled(xyz, rgb, cfg, float(cfg["tile_m"]), progress)
     pts, col = _check_cloud(xyz, rgb)
     say("voxel downsampling", 0.0)
     vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))

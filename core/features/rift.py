@@ -68,8 +68,7 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
     grad[seen] = _intensity_gradient(tree, xyz, inten, normals, seen, float(rc["gradient_radius"]))
     mag = np.linalg.norm(grad, axis=1)
     unit = (grad / np.where(mag > 0, mag, 1.0)[:, None]).astype(np.float32)
-    origin = xyz.mean(axis=0)  # float32 offsets stay precise for georeferenced clouds
-    xyz32, nrm32 = (xyz - origin).astype(np.float32), normals.astype(np.float32)
+    nrm32 = normals.astype(np.float32)
     mag32 = mag.astype(np.float32)
     desc = np.zeros((len(kps), dim))
     order = cKDTree(kps).indices  # spatially coherent chunks make the pair search cheaper
@@ -79,7 +78,9 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
         pr = cKDTree(kp).sparse_distance_matrix(tree, rad, output_type="ndarray")
         sel = (pr["v"] > 1e-9) & (mag[pr["j"]] > 0)
         i, j, d = pr["i"][sel], pr["j"][sel], pr["v"][sel].astype(np.float32)
-        r = xyz32[j] - (kp - origin).astype(np.float32)[i]
+        # offsets in float64, then float32: precise for georeferenced clouds, and independent
+        # of the rest of the cloud (a tile gives the same descriptors as the whole cloud)
+        r = (xyz[j] - kp[i]).astype(np.float32)
         rn, rg = np.einsum("qi,qi->q", r, nrm32[j]), np.einsum("qi,qi->q", r, unit[j])
         rt = np.sqrt(np.maximum(d * d - rn * rn, 0.0))  # radial length in the tangent plane
         cos = np.where(rt > 0, rg / np.where(rt > 0, rt, 1.0), 1.0)

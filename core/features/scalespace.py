@@ -91,7 +91,9 @@ def smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
     var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
     steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
     reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
-    pos = pos - pos.min(axis=0)
+    # grid aligned to whole grid units of the world frame (not to the points' minimum), so a
+    # tile of the cloud gets the same grid, hence the same values, as the whole cloud
+    pos = pos - np.floor(pos.min(axis=0))
     base = np.floor(pos).astype(np.int64)
     frac, vals = pos - base, np.column_stack([counts, sums])
     corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])

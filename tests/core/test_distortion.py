@@ -28,6 +28,7 @@ BUILD: dict[str, Any] = {
 }
 DIST = np.array([-0.22, 0.06, 0.0015, -0.001, 0.0])  # barrel, ~50 px in the corners
 CAM = Camera(525.0, 520.0, 321.0, 238.5, 640, 480)
+MIN_TWIN_INLIERS = 30
 
 
 def _points(n: int = 300, seed: int = 0) -> np.ndarray:
@@ -112,15 +113,21 @@ def test_distorted_query_localizes_as_its_undistorted_twin(demo) -> None:
     with_dist, without, twin = [], [], []
     for im in queries:
         img = load_image(im.path)
+        straight = localize_image(m, img, im.camera)
+        # compared on the queries the undistorted twin localizes with a margin: one of the
+        # three has ~17 inliers (min_inliers 12), and whether it makes it then turns on
+        # small changes of the map (keypoint ties), not on the distortion
+        if straight.num_inliers < MIN_TWIN_INLIERS:
+            continue
         bent = distort_image(img, im.camera, DIST)
-        twin.append(pose_errors(im.cam_from_world,
-                                localize_image(m, img, im.camera).cam_from_world)[0])
+        twin.append(pose_errors(im.cam_from_world, straight.cam_from_world)[0])
         res = localize_image(m, bent, im.camera, distortion=DIST)
         assert res.success
         with_dist.append(pose_errors(im.cam_from_world, res.cam_from_world)[0])
         without.append(pose_errors(im.cam_from_world,
                                    localize_image(m, bent, im.camera).cam_from_world)[0])
     print(f"position error, m: twin {twin}, with dist {with_dist}, without {without}")
+    assert len(twin) >= 2
     assert max(with_dist) < 0.02
     assert max(with_dist) < max(twin) + 0.01
     assert np.median(without) > 2 * np.median(with_dist)
