@@ -139,7 +139,8 @@ def features3d_stage(ctx: BuildContext, cloud: PointCloud) -> tuple[np.ndarray, 
     f3 = _cached(ctx.work / "features3d.npz", k3)
     if f3 is None:
         kp = extract_3d(cloud.xyz, cloud.rgb, ctx.cfg["features3d"],
-                        progress=lambda s, f: ctx.say(f"features3d: {s}", 0.05 + 0.25 * f))
+                        progress=lambda s, f: ctx.say(f"features3d: {s}", 0.05 + 0.25 * f),
+                        par=ctx.par)
         f3 = {"xyz": kp.xyz, "descriptors": kp.descriptors}
         _store(ctx.work / "features3d.npz", k3, f3)
     kp_xyz, desc3d = f3["xyz"], f3["descriptors"].astype(np.float32)

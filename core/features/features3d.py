@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -38,6 +38,9 @@ from core.features.pointcloud import CHUNK as _CHUNK
 from core.features.pointcloud import K_FIT as _K_FIT
 from core.features.pointcloud import check_points as _points
 from core.features.pointcloud import knn as _knn
+
+if TYPE_CHECKING:
+    from core.parallel import Parallel
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "detector": "sift3d",        # "sift3d" (DoG on colour/curvature) or "harris3d" (geometry)
@@ -370,10 +373,12 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
 
 
 def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None,
-               progress: Callable[[str, float], None] | None = None) -> Keypoints3D:
+               progress: Callable[[str, float], None] | None = None,
+               par: Parallel | None = None) -> Keypoints3D:
     """Full pipeline on a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8): voxel
     downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``);
-    with config "tile_m" set, tile by tile (``core.features.tiles``), same result.
+    with config "tile_m" set, tile by tile (``core.features.tiles``), same result, the tiles
+    run by ``par`` (core.parallel; default: in this process).
     ``progress(stage, fraction in [0, 1])`` is called between stages."""
     def say(stage: str, frac: float) -> None:
         if progress is not None:
@@ -383,7 +388,7 @@ def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | Non
     if cfg["tile_m"] is not None:
         from core.features.tiles import extract_3d_tiled  # imports this module
 
-        return extract_3d_tiled(xyz, rgb, cfg, float(cfg["tile_m"]), progress)
+        return extract_3d_tiled(xyz, rgb, cfg, float(cfg["tile_m"]), progress, par)
     pts, col = _check_cloud(xyz, rgb)
     say("voxel downsampling", 0.0)
     vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))

@@ -25,6 +25,7 @@ import numpy as np
 from core.errors import InvalidInputError
 from core.features import features3d as f3
 from core.features import scalespace
+from core.parallel import Parallel
 
 
 def margin_m(config: Mapping[str, Any] | None) -> float:
@@ -120,13 +121,36 @@ def _n_octaves(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray, cell:
     return next((o for o, s in enumerate(seen) if s is not None), len(grids))
 
 
+def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+               cfg: Mapping[str, Any], n_oct: int | None, edge: int, cap: int
+               ) -> tuple[np.ndarray, ...]:
+    """One tile: item = (lower corner (3,) in voxel cells, its extended points' xyz (M, 3),
+    intensity (M,), voxel cells (M, 3)) -> its core's keypoints (xyz, RIFT, scale, response,
+    score, sort key), its strongest ``cap`` first (0 = all)."""
+    corner, xyz, inten, cell = item
+    vox = float(cfg["voxel_size"])
+    vx, vin, vcell = _voxels(xyz, inten, cell, vox)
+    normals, curv = f3._normals_curvature(vx, float(cfg["normal_radius"]))
+    c = f3.candidates(vx, vin, normals, curv, cfg, n_oct)
+    wc = vcell[c.voxel]
+    core = np.all((wc >= corner) & (wc < corner + edge), axis=1)
+    sort = np.column_stack([c.key[core], wc[core]])
+    order = _order(c.score[core], sort)[:cap or None]  # a tile's share of the global cap
+    kxyz = c.xyz[core][order]
+    desc = f3.describe_rift(vx, vin, normals, kxyz, cfg)
+    return (kxyz, desc, c.scale[core][order], c.response[core][order], c.score[core][order],
+            sort[order])
+
+
 def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None,
-                     tile_m: float, progress: Callable[[str, float], None] | None = None
-                     ) -> f3.Keypoints3D:
+                     tile_m: float, progress: Callable[[str, float], None] | None = None,
+                     par: Parallel | None = None) -> f3.Keypoints3D:
     """``extract_3d`` tile by tile (cubic tiles of edge tile_m metres, each with a margin of
     ``margin_m(config)``): xyz (N, 3) metres, rgb (N, 3) uint8 -> the same ``Keypoints3D``.
     tile_m must be at least the margin (InvalidInputError otherwise).
-    ``progress(stage, fraction in [0, 1])`` is called per tile."""
+    ``progress(stage, fraction in [0, 1])`` is called per tile. ``par`` (core.parallel) runs
+    the tiles, each task sent only its own tile's points (default: in this process); the
+    result is the same whichever runs them."""
     cfg = f3._config(config)
     pts, col = f3._check_cloud(xyz, rgb)
     vox = float(cfg["voxel_size"])
@@ -144,21 +168,16 @@ def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     n_oct = (_n_octaves(cfg, pts, inten, cell, _tiles(cell, edge, halo))
              if cfg["detector"] == "sift3d" else None)
     cap = int(cfg["max_keypoints"])
+    items = ((corner, pts[ext], inten[ext], cell[ext])
+             for corner, _, ext in _tiles(cell, edge, halo))
     parts: list[tuple[np.ndarray, ...]] = []
-    for t, (corner, _, ext) in enumerate(_tiles(cell, edge, halo)):
-        if progress is not None:
-            progress(f"tile {t + 1}/{n_tiles}", t / n_tiles)
-        vx, vin, vcell = _voxels(pts[ext], inten[ext], cell[ext], vox)
-        normals, curv = f3._normals_curvature(vx, float(cfg["normal_radius"]))
-        c = f3.candidates(vx, vin, normals, curv, cfg, n_oct)
-        wc = vcell[c.voxel]
-        core = np.all((wc >= corner) & (wc < corner + edge), axis=1)
-        sort = np.column_stack([c.key[core], wc[core]])
-        order = _order(c.score[core], sort)[:cap or None]  # a tile's share of the global cap
-        kxyz = c.xyz[core][order]
-        desc = f3.describe_rift(vx, vin, normals, kxyz, cfg)
-        parts.append((kxyz, desc, c.scale[core][order], c.response[core][order],
-                      c.score[core][order], sort[order]))
+    if progress is not None:
+        progress(f"tile 1/{n_tiles}", 0.0)
+    for t, part in enumerate((par or Parallel()).imap(
+            _tile_task, items, {"cfg": cfg, "n_oct": n_oct, "edge": edge, "cap": cap})):
+        parts.append(part)
+        if progress is not None and t + 1 < n_tiles:
+            progress(f"tile {t + 2}/{n_tiles}", (t + 1) / n_tiles)
     if progress is not None:
         progress("done", 1.0)
     dim = int(cfg["rift"]["n_rings"]) * int(cfg["rift"]["n_bins"])

@@ -105,3 +105,18 @@ def test_too_small_a_margin_is_visible(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(tiles, "margin_m", lambda _cfg: 0.03)
     cut = tiles.extract_3d_tiled(xyz, rgb, ONE_OCTAVE, 0.26)
     assert len(cut) != len(whole) or np.abs(cut.descriptors - whole.descriptors).max() > 0.1
+
+
+def test_tiles_on_worker_processes_are_the_same() -> None:
+    from core.parallel import Parallel
+
+    xyz, rgb = _cloud()
+    whole = f3.extract_3d(xyz, rgb, ONE_OCTAVE)
+    seen: list[str] = []
+    with Parallel(jobs=2) as par:
+        cut = f3.extract_3d(xyz, rgb, ONE_OCTAVE | {"tile_m": 0.26}, par=par,
+                            progress=lambda stage, frac: seen.append(stage))
+    _same(whole, cut)
+    n = int(seen[0].split("/")[1])
+    assert n > 1
+    assert seen == [f"tile {t}/{n}" for t in range(1, n + 1)] + ["done"]
