@@ -122,6 +122,16 @@ def _localize_query(a: argparse.Namespace) -> tuple[Any, Any, Any, Any, dict[str
     return img, intr, dist, res, out
 
 
+def cmd_split_scene(a: argparse.Namespace) -> int:
+    from core.site import split_scene
+
+    plan = split_scene(a.scene, a.out, a.block_m, a.overlap_m, a.min_train, a.prefix)
+    print(json.dumps({"site": str(plan.out_dir / "site.json"), "axes": list(plan.axes),
+                      "blocks": [b.to_dict() for b in plan.blocks],
+                      "skipped": [{"name": n, "n_train": t} for n, t in plan.skipped]}))
+    return 0
+
+
 def cmd_localize(a: argparse.Namespace) -> int:
     *_, res, out = _localize_query(a)
     print(json.dumps(_json_safe(out)))
@@ -242,6 +252,18 @@ def parser() -> argparse.ArgumentParser:
                    "scheduler's tcp://HOST:PORT (default: $SCANLOC_DASK_SCHEDULER; wins over "
                    "--jobs); the workers need scanloc installed")
     s.set_defaults(fn=cmd_build_map)
+    s = sub.add_parser("split-scene", help="cut a large site's scene into overlapping blocks: "
+                       "one sub-scene (then build-map) each, bounds in site.json")
+    s.add_argument("scene")
+    s.add_argument("out", help="new (or empty) folder for the sub-scenes and site.json")
+    s.add_argument("--block-m", type=float, required=True,
+                   help="block side, metres, along the cloud's two widest axes")
+    s.add_argument("--overlap-m", type=float, default=2.0,
+                   help="bounds = block grown by this on each side, metres (default 2)")
+    s.add_argument("--min-train", type=int, default=10,
+                   help="leave out blocks with fewer training images (default 10)")
+    s.add_argument("--prefix", default="block", help="sub-scene names PREFIX-I-J (map ids)")
+    s.set_defaults(fn=cmd_split_scene)
     s = sub.add_parser("localize", help="localize one image; prints one JSON pose")
     _query_arguments(s)
     s.set_defaults(fn=cmd_localize)

@@ -313,12 +313,29 @@ def localize_image(m: Map, image: np.ndarray, camera: Camera,
         inlier_points3d=None if res.inlier_points3d is None else res.inlier_points3d + origin)
 
 
+def prior_reaches(m: Map, prior: PosePrior, cfg: Mapping[str, Any]) -> bool:
+    """Whether a camera the prior admits (in the map's frame) could see any of the map's 3D
+    keypoints within ``localize.prior_max_distance_m`` of ``cfg`` (the map's resolved
+    config, or it with overrides), whatever its orientation. False routes a query away
+    from a sub-map of a large site (core.multimap) before its SIFT is even extracted."""
+    if prior.position is None:
+        return True
+    d = float(cfg["localize"]["prior_max_distance_m"])
+    return bool(prior.point_mask(m.xyz, d, 180.0).any())
+
+
 def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str, Any] | None,
               prior: PosePrior | None, dist: np.ndarray | None = None,
               features: FeatureCache | None = None) -> LocalizationResult:
     """``localize_image`` in the map's frame."""
     cfg = _config(m, overrides)
     lap = _Laps()
+    if prior is not None and not prior_reaches(m, prior, cfg):
+        lap("prior")
+        return LocalizationResult(
+            False, None, 0, 0, 0, 0, 0.0,
+            f"the prior lies outside this map: no 3D keypoint within "
+            f"{float(cfg['localize']['prior_max_distance_m']):g} m of its ball", lap.t)
     mt = _match(m, image, camera, cfg, lap, prior, dist, features)
     t, n_kp, n_scored, n_match = lap.t, mt.num_keypoints, mt.num_scored_pairs, len(mt.points2d)
     if n_kp < 4:

@@ -276,6 +276,41 @@ def test_pose_prior_keeps_the_pose_near_and_refuses_it_far(small_map):
     assert pose_errors(im.cam_from_world, oriented.cam_from_world)[0] < 0.02
 
 
+def test_a_prior_routes_a_query_to_the_sub_maps_it_reaches(small_map):
+    """A site as two sub-maps (here the map and a copy placed 100 m away): with a prior the
+    far one is skipped before SIFT, and the query goes to the near one."""
+    from dataclasses import replace
+
+    from core.localize import prior_reaches
+    from core.multimap import localize_in_maps
+    from core.prior import PosePrior
+
+    scene, map_dir = small_map
+    m = load_map(map_dir)
+    far_map = replace(m, map_id="far", xyz=m.xyz + np.array([100.0, 0.0, 0.0]))
+    im = read_scene(scene).split("query")[1]
+    img = load_image(im.path)
+    prior = PosePrior.from_mapping({"position": im.cam_from_world.center.tolist(),
+                                    "radius_m": 1.0})
+    assert prior_reaches(m, prior, m.resolved_config)
+    assert not prior_reaches(far_map, prior, m.resolved_config)
+    skipped = localize_image(far_map, img, im.camera, prior=prior)
+    assert not skipped.success
+    assert skipped.num_keypoints == 0
+    assert "outside this map" in (skipped.reason or "")
+    assert set(skipped.timings_ms) == {"prior", "total"}  # nothing else ran
+    # prior_max_distance_m is 10 m: a 1 m ball 11.5 m above every keypoint is out of reach
+    top = m.xyz.max(axis=0) + np.array([0.0, 0.0, 10.5 + 1.0 + 1e-3])
+    beyond = PosePrior.from_mapping({"position": top.tolist(), "radius_m": 1.0})
+    assert not prior_reaches(m, beyond, m.resolved_config)
+    assert prior_reaches(m, beyond, {"localize": {"prior_max_distance_m": 20.0}})
+    both = localize_in_maps([far_map, m], img, im.camera, prior=prior)
+    assert both.map_id == m.map_id
+    assert both.result.success
+    assert [a.reason is None for a in both.attempts()] == [False, True]
+    assert pose_errors(im.cam_from_world, both.result.cam_from_world)[0] < 0.02
+
+
 def test_evaluate_with_a_prior_ball(small_map):
     scene, map_dir = small_map
     m = load_map(map_dir)
