@@ -24,7 +24,7 @@ do; curvature keypoints (PCL's choice for clouds without colour) only 1.1x, "bot
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -222,12 +222,15 @@ def octave_grids(sc: Mapping[str, Any], voxel: float) -> list[tuple[float, np.nd
 
 
 def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxel: float,
-                 sc: Mapping[str, Any], n_octaves: int | None = None
+                 sc: Mapping[str, Any], n_octaves: int | None = None,
+                 origins: Sequence[np.ndarray] | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """3D-SIFT: (positions (K, 3), scale (K,), |DoG| (K,), |DoG| / threshold (K,), key (K, 6)
     int64). Rows are in the order of key = (octave, channel, level, cell index x, y, z in the
     world grid of edge h). n_octaves: how many octaves to run (a tile of a cloud is told the
-    whole cloud's); None = as PCL, stop at the first octave with fewer than 25 cells."""
+    whole cloud's); None = as PCL, stop at the first octave with fewer than 25 cells.
+    origins: per octave, the smoothing grid's origin (3,) in units of h (a tile is told the
+    whole cloud's: ``grid_origin``); None = this cloud's own."""
     n = int(sc["n_scales_per_octave"])
     vals = np.column_stack([v for v, _ in channels])
     found: list[tuple[np.ndarray, ...]] = []
@@ -241,7 +244,7 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
         member[inv] = np.arange(len(inv))  # one point of each cell: its world cell index
         ctr = scalespace.cell_sums(inv, cnt.size, xyz) / cnt[:, None]
         level = scalespace.smooth_points(ctr / h, cnt, scalespace.cell_sums(inv, cnt.size, vals),
-                                         sigmas / h)
+                                         sigmas / h, None if origins is None else origins[o])
         dog = np.diff(level, axis=0)
         tree = cKDTree(ctr)
         for ch, (_, thr) in enumerate(channels):
@@ -259,6 +262,19 @@ def _detect_sift(xyz: np.ndarray, channels: list[tuple[np.ndarray, float]], voxe
                 np.zeros((0, 6), np.int64))
     p, sc_, r, score, key = (np.concatenate(a) for a in zip(*found, strict=True))
     return p, sc_, r, score, key
+
+
+def grid_origin(xyz: np.ndarray, h: float, use: np.ndarray | None = None) -> np.ndarray:
+    """The smoothing grid's origin (3,) in units of h of an octave with cells of edge h
+    metres over points xyz (M, 3): the minimum of the cells' centroids / h, over the cells
+    holding a point of ``use`` (M,) bool (default all), computed as ``_detect_sift`` does."""
+    inv, cnt = scalespace.cells(xyz, h)
+    ctr = scalespace.cell_sums(inv, cnt.size, xyz) / cnt[:, None]
+    if use is None:
+        return np.asarray((ctr / h).min(axis=0))
+    held = np.zeros(cnt.size, bool)
+    held[inv[use]] = True
+    return np.asarray((ctr[held] / h).min(axis=0)) if held.any() else np.full(3, np.inf)
 
 
 def _detect_harris(xyz: np.ndarray, normals: np.ndarray,
@@ -304,10 +320,11 @@ class Candidates:
 
 
 def candidates(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np.ndarray,
-               cfg: Mapping[str, Any], n_octaves: int | None = None) -> Candidates:
+               cfg: Mapping[str, Any], n_octaves: int | None = None,
+               origins: Sequence[np.ndarray] | None = None) -> Candidates:
     """Keypoints of a voxelised cloud (xyz (M, 3), intensity (M,), normals (M, 3), curvature
     (M,)) after non-maximum suppression, unsorted (``Candidates``); cfg a checked features3d
-    config; n_octaves as ``_detect_sift``."""
+    config; n_octaves and origins as ``_detect_sift``."""
     vox = float(cfg["voxel_size"])
     if cfg["detector"] == "harris3d":
         hc = cfg["harris3d"]
@@ -323,7 +340,7 @@ def candidates(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np
             channels.append((inten, float(sc["min_contrast"])))
         if sc["channel"] in ("curvature", "both"):
             channels.append((curv, float(sc["min_contrast_curvature"])))
-        pts, scale, resp, score, key = _detect_sift(xyz, channels, vox, sc, n_octaves)
+        pts, scale, resp, score, key = _detect_sift(xyz, channels, vox, sc, n_octaves, origins)
         vidx = np.zeros(0, np.int64)
         if len(pts):  # octave centroids -> nearest cloud point, then merge duplicates
             vidx = _nearest(xyz, pts)

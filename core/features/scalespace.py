@@ -77,23 +77,23 @@ def blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray
 
 
 def smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
-                  sigmas: np.ndarray) -> np.ndarray:
+                  sigmas: np.ndarray, origin: np.ndarray | None = None) -> np.ndarray:
     """Normalised Gaussian smoothing of point data on dense grids (occupied blocks only).
 
     pos (M, 3) positions in grid units; counts (M,) weights; sums (M, C) weighted values;
     sigmas (S,) increasing, in grid units. Points are splatted trilinearly, blurred (cascade
     of separable Gaussians, truncated at 3 sigma; the two tents' variance 1/3 is taken off)
     and read back trilinearly. Returns (S, M, C) float32 estimates of
-    sum_j G(p_i - p_j) sums_j / sum_j G(p_i - p_j) counts_j.
+    sum_j G(p_i - p_j) sums_j / sum_j G(p_i - p_j) counts_j. The grid's nodes are at
+    ``origin`` (3,) plus whole grid units, origin <= every pos; default: the points' minimum
+    (a tile of a cloud passes the whole cloud's, core.features.tiles, to get its values).
     """
     m, c = sums.shape
     out = np.empty((len(sigmas), m, c), np.float32)
     var = np.maximum(np.asarray(sigmas, np.float64) ** 2 - 1.0 / 3.0, 0.04)
     steps = np.sqrt(np.diff(np.concatenate([[0.0], var])))
     reach = int(np.sum((3.0 * steps + 0.5).astype(int)))  # support of the cascade (ndimage radii)
-    # grid aligned to whole grid units of the world frame (not to the points' minimum), so a
-    # tile of the cloud gets the same grid, hence the same values, as the whole cloud
-    pos = pos - np.floor(pos.min(axis=0))
+    pos = pos - (pos.min(axis=0) if origin is None else np.asarray(origin, np.float64))
     base = np.floor(pos).astype(np.int64)
     frac, vals = pos - base, np.column_stack([counts, sums])
     corner = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])

@@ -9,7 +9,8 @@ blur, extremum and border neighbourhoods, snapping, duplicate merging; Harris wi
 suppression; RIFT's support plus the gradient and normal fits at its edge). Only keypoints
 whose voxel is in the tile's core are kept. The untiled code's global steps are reproduced:
 the number of octaves (PCL stops at the first octave with < 25 cells in the whole cloud) is
-decided over the whole cloud first, the scale-space grid is aligned to the world frame, and
+decided over the whole cloud first, so is the origin of each octave's smoothing grid (the
+minimum of the cloud's octave-cell centroids, from cells complete within a tile's margin), and
 the strongest-first sort with its tie order (detection order) and the ``max_keypoints`` cap
 are applied after merging. Points keep their original relative order inside a tile, so the
 voxel sums are bitwise those of the whole cloud.
@@ -122,7 +123,8 @@ def _n_octaves(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray, cell:
 
 
 def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
-               cfg: Mapping[str, Any], n_oct: int | None, edge: int, cap: int
+               cfg: Mapping[str, Any], n_oct: int | None,
+               origins: list[np.ndarray] | None, edge: int, cap: int
                ) -> tuple[np.ndarray, ...]:
     """One tile: item = (lower corner (3,) in voxel cells, its extended points' xyz (M, 3),
     intensity (M,), voxel cells (M, 3)) -> its core's keypoints (xyz, RIFT, scale, response,
@@ -131,7 +133,7 @@ def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     vox = float(cfg["voxel_size"])
     vx, vin, vcell = _voxels(xyz, inten, cell, vox)
     normals, curv = f3._normals_curvature(vx, float(cfg["normal_radius"]))
-    c = f3.candidates(vx, vin, normals, curv, cfg, n_oct)
+    c = f3.candidates(vx, vin, normals, curv, cfg, n_oct, origins)
     wc = vcell[c.voxel]
     core = np.all((wc >= corner) & (wc < corner + edge), axis=1)
     sort = np.column_stack([c.key[core], wc[core]])
@@ -140,6 +142,25 @@ def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     desc = f3.describe_rift(vx, vin, normals, kxyz, cfg)
     return (kxyz, desc, c.scale[core][order], c.response[core][order], c.score[core][order],
             sort[order])
+
+
+def _grid_origins(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray,
+                  cell: np.ndarray, edge: int,
+                  tiles: Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """Per 3D-SIFT octave, the whole cloud's smoothing-grid origin (3,) in grid units
+    (features3d.grid_origin of the whole voxelised cloud): the minimum over the tiles of the
+    centroids of the octave cells holding a voxel of the tile's core. Such a cell lies within
+    the tile's margin (larger than a cell), so its voxels, their order and its centroid are
+    those of the whole cloud."""
+    vox = float(cfg["voxel_size"])
+    grids = f3.octave_grids(cfg["sift3d"], vox)
+    best = [np.full(3, np.inf) for _ in grids]
+    for corner, _, ext in tiles:
+        vx, _, vcell = _voxels(xyz[ext], inten[ext], cell[ext], vox)
+        core = np.all((vcell >= corner) & (vcell < corner + edge), axis=1)
+        for o, (h, _) in enumerate(grids):
+            best[o] = np.minimum(best[o], f3.grid_origin(vx, h, core))
+    return best
 
 
 def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None,
@@ -165,8 +186,9 @@ def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     cell = np.floor(pts / vox).astype(np.int64)
     inten = col.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
     n_tiles = len(np.unique(np.floor_divide(cell, edge), axis=0))
-    n_oct = (_n_octaves(cfg, pts, inten, cell, _tiles(cell, edge, halo))
-             if cfg["detector"] == "sift3d" else None)
+    sift = cfg["detector"] == "sift3d"
+    n_oct = _n_octaves(cfg, pts, inten, cell, _tiles(cell, edge, halo)) if sift else None
+    origins = _grid_origins(cfg, pts, inten, cell, edge, _tiles(cell, edge, halo)) if sift else None
     cap = int(cfg["max_keypoints"])
     items = ((corner, pts[ext], inten[ext], cell[ext])
              for corner, _, ext in _tiles(cell, edge, halo))
@@ -174,7 +196,8 @@ def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     if progress is not None:
         progress(f"tile 1/{n_tiles}", 0.0)
     for t, part in enumerate((par or Parallel()).imap(
-            _tile_task, items, {"cfg": cfg, "n_oct": n_oct, "edge": edge, "cap": cap})):
+            _tile_task, items, {"cfg": cfg, "n_oct": n_oct, "origins": origins, "edge": edge,
+                                "cap": cap})):
         parts.append(part)
         if progress is not None and t + 1 < n_tiles:
             progress(f"tile {t + 2}/{n_tiles}", (t + 1) / n_tiles)
