@@ -26,9 +26,11 @@ def config_schema() -> dict[str, Any]:
     options, nested as there; an unknown key or a non-object where the defaults hold an object
     is refused (400), and so are localize.min_probability outside [0.5, 1), min_confidence
     outside [0, 1], a non-positive prior_max_distance_m, cloud.voxel_size or
-    cloud.max_points. Option values are otherwise not
+    cloud.max_points, and a matcher.search or matcher.halving that
+    core.matching.search.check_config refuses. Option values are otherwise not
     checked when the job is submitted (a job with unusable ones fails)."""
     from core.localize_config import MATCHER_CUT
+    from core.matching.search import SEARCHES
     from core.presets import STAGE_DEFAULTS
 
     def section(defaults: dict[str, Any]) -> dict[str, Any]:
@@ -47,6 +49,12 @@ def config_schema() -> dict[str, Any]:
         "voxel_size": {"anyOf": [{"type": "number", "exclusiveMinimum": 0.0},
                                  {"type": "null"}]},
         "max_points": {"type": "integer", "minimum": 1}}
+    # and the matcher's search options core.matching.search.check_config refuses
+    schema["properties"]["matcher"]["properties"] |= {
+        "search": {"enum": list(SEARCHES)},
+        "halving": {"type": "object", "additionalProperties": False, "properties": {
+            "eta": {"type": "integer", "minimum": 2},
+            "min_rows": {"type": "integer", "minimum": 1}}}}
     return schema
 
 

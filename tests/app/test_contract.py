@@ -110,7 +110,8 @@ def test_localize_form_fields_declare_their_constraints(doc: dict[str, Any]) -> 
 def test_create_map_bodies_are_as_strict_as_the_server(doc: dict[str, Any]) -> None:
     js = _body(doc, "post", "/maps", "application/json")
     mp = _body(doc, "post", "/maps", "multipart/form-data")
-    cfg = {"localize": {"min_probability": 0.6}, "features3d": {"sift3d": {"edge_ratio": 5}}}
+    cfg = {"localize": {"min_probability": 0.6}, "features3d": {"sift3d": {"edge_ratio": 5}},
+           "matcher": {"search": "halving", "halving": {"eta": 2}}}
     accepted = [{"map_id": "x", "scene_path": "s"},
                 {"map_id": "x", "scene_path": "s", "preset": "paper", "config": cfg}]
     refused = [{"map_id": "x"},  # neither archive nor scene_path: 400
@@ -123,7 +124,9 @@ def test_create_map_bodies_are_as_strict_as_the_server(doc: dict[str, Any]) -> N
                {"map_id": "x", "scene_path": "s", "config": {"localize": 5}},
                {"map_id": "x", "scene_path": "s", "config": {"pose": {"nope": 1}}},
                {"map_id": "x", "scene_path": "s", "config": {"localize": {"min_probability": 0.3}}},
-               {"map_id": "x", "scene_path": "s", "config": {"localize": {"min_probability": 1}}}]
+               {"map_id": "x", "scene_path": "s", "config": {"localize": {"min_probability": 1}}},
+               {"map_id": "x", "scene_path": "s", "config": {"matcher": {"search": None}}},
+               {"map_id": "x", "scene_path": "s", "config": {"matcher": {"halving": {"eta": 1}}}}]
     assert [_valid(js, b) for b in accepted] == [True] * len(accepted)
     assert [_valid(js, b) for b in refused] == [False] * len(refused)
     assert _valid(mp, {"map_id": "x", "archive": "...", "config": cfg})
