@@ -57,7 +57,15 @@ def blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray
     edge = base.max(axis=0) + 1
     while np.prod(edge + 4 * halo) > MAX_CELLS and edge.max() > 2 * halo:  # + zero padding
         edge[np.argmax(edge)] = (edge.max() + 1) // 2
-    blk = base // edge
+    for b, own, src in occupied_blocks(base // edge):
+        inside = np.all((base[src] >= b * edge - halo) & (base[src] < (b + 1) * edge + halo), 1)
+        yield own, src[inside]
+
+
+def occupied_blocks(blk: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Points grouped by block: blk (M, 3) int64 >= 0, each point's block index. Yields, per
+    occupied block in the order of its flat index, the block (3,), the indices of its points
+    (ascending) and those of the points in it and its 26 neighbours (block by block)."""
     dims = tuple(int(v) for v in blk.max(axis=0) + 1)
     key = np.ravel_multi_index(tuple(blk.T), dims)
     order = np.argsort(key, kind="stable")
@@ -71,9 +79,7 @@ def blocks(base: np.ndarray, halo: int) -> Iterator[tuple[np.ndarray, np.ndarray
         keys = np.ravel_multi_index(tuple(nb.T), dims)
         pos = np.minimum(np.searchsorted(ukey, keys), len(ukey) - 1)
         pos = pos[ukey[pos] == keys]
-        src = np.concatenate([order[start[p]:stop[p]] for p in pos])
-        inside = np.all((base[src] >= b * edge - halo) & (base[src] < (b + 1) * edge + halo), 1)
-        yield order[start[k]:stop[k]], src[inside]
+        yield b, order[start[k]:stop[k]], np.concatenate([order[start[p]:stop[p]] for p in pos])
 
 
 def smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,

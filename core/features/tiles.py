@@ -71,22 +71,10 @@ def _tiles(cell: np.ndarray, edge: int, halo: int
     by halo <= edge cells."""
     t = np.floor_divide(cell, edge)
     lo = t.min(axis=0)
-    dims = tuple(int(v) for v in t.max(axis=0) - lo + 1)
-    key = np.ravel_multi_index(tuple((t - lo).T), dims)
-    order = np.argsort(key, kind="stable")
-    ukey, start = np.unique(key[order], return_index=True)
-    stop = np.append(start[1:], len(order))
-    near = np.array([[i // 9 - 1, i // 3 % 3 - 1, i % 3 - 1] for i in range(27)])
-    for k in range(len(ukey)):
-        b = np.array(np.unravel_index(ukey[k], dims))
-        nb = b + near
-        nb = nb[np.all((nb >= 0) & (nb < dims), axis=1)]
-        keys = np.ravel_multi_index(tuple(nb.T), dims)
-        pos = np.minimum(np.searchsorted(ukey, keys), len(ukey) - 1)
-        src = np.concatenate([order[start[p]:stop[p]] for p in pos[ukey[pos] == keys]])
+    for b, own, src in scalespace.occupied_blocks(t - lo):
         corner = (b + lo) * edge
         inside = np.all((cell[src] >= corner - halo) & (cell[src] < corner + edge + halo), 1)
-        yield corner, np.sort(order[start[k]:stop[k]]), np.sort(src[inside])
+        yield corner, np.sort(own), np.sort(src[inside])
 
 
 def _voxels(xyz: np.ndarray, inten: np.ndarray, cell: np.ndarray, vox: float
@@ -100,26 +88,34 @@ def _voxels(xyz: np.ndarray, inten: np.ndarray, cell: np.ndarray, vox: float
     return sums[:, :3], sums[:, 3], vcell
 
 
-def _n_octaves(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray, cell: np.ndarray,
-               tiles: Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> int:
-    """Octaves the whole cloud runs: PCL stops at the first octave with < 25 cells. Counted on
-    the tiles' cores (voxels are whole there); stops once every octave has 25 in one tile."""
+def _whole_cloud(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray, cell: np.ndarray,
+                 edge: int, tiles: Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                 ) -> tuple[int, list[np.ndarray]]:
+    """What the untiled 3D-SIFT decides over the whole cloud, in one pass over the tiles:
+    the octaves it runs (PCL stops at the first octave with < 25 cells, counted on the tiles'
+    core voxels, which are whole there) and, per octave, its smoothing-grid origin (3,) in grid
+    units (features3d.grid_origin of the whole voxelised cloud): the minimum over the tiles of
+    the centroids of the octave cells holding a core voxel. Such a cell lies within the tile's
+    margin (larger than a cell), so its voxels, their order and its centroid are those of the
+    whole cloud."""
     vox = float(cfg["voxel_size"])
     grids = f3.octave_grids(cfg["sift3d"], vox)
     seen: list[set[tuple[int, ...]] | None] = [set() for _ in grids]  # None: >= 25 cells
-    for _, core, _ in tiles:
-        vx = _voxels(xyz[core], inten[core], cell[core], vox)[0]
+    best = [np.full(3, np.inf) for _ in grids]
+    for corner, _, ext in tiles:
+        vx, _, vcell = _voxels(xyz[ext], inten[ext], cell[ext], vox)
+        core = np.all((vcell >= corner) & (vcell < corner + edge), axis=1)
         for o, (h, _) in enumerate(grids):
+            best[o] = np.minimum(best[o], f3.grid_origin(vx, h, core))
             got = seen[o]
             if got is None:
                 continue
-            u = np.unique(np.floor(vx / h).astype(np.int64), axis=0)
+            u = np.unique(np.floor(vx[core] / h).astype(np.int64), axis=0)
             got.update(map(tuple, u[:25].tolist()))
             if len(got) >= 25:
                 seen[o] = None
-        if all(s is None for s in seen):
-            break
-    return next((o for o, s in enumerate(seen) if s is not None), len(grids))
+    n_oct = next((o for o, s in enumerate(seen) if s is not None), len(grids))
+    return n_oct, best
 
 
 def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
@@ -142,25 +138,6 @@ def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     desc = f3.describe_rift(vx, vin, normals, kxyz, cfg)
     return (kxyz, desc, c.scale[core][order], c.response[core][order], c.score[core][order],
             sort[order])
-
-
-def _grid_origins(cfg: Mapping[str, Any], xyz: np.ndarray, inten: np.ndarray,
-                  cell: np.ndarray, edge: int,
-                  tiles: Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> list[np.ndarray]:
-    """Per 3D-SIFT octave, the whole cloud's smoothing-grid origin (3,) in grid units
-    (features3d.grid_origin of the whole voxelised cloud): the minimum over the tiles of the
-    centroids of the octave cells holding a voxel of the tile's core. Such a cell lies within
-    the tile's margin (larger than a cell), so its voxels, their order and its centroid are
-    those of the whole cloud."""
-    vox = float(cfg["voxel_size"])
-    grids = f3.octave_grids(cfg["sift3d"], vox)
-    best = [np.full(3, np.inf) for _ in grids]
-    for corner, _, ext in tiles:
-        vx, _, vcell = _voxels(xyz[ext], inten[ext], cell[ext], vox)
-        core = np.all((vcell >= corner) & (vcell < corner + edge), axis=1)
-        for o, (h, _) in enumerate(grids):
-            best[o] = np.minimum(best[o], f3.grid_origin(vx, h, core))
-    return best
 
 
 def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None,
@@ -187,8 +164,8 @@ def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     inten = col.astype(np.float64) @ np.array([0.299, 0.587, 0.114]) / 255.0
     n_tiles = len(np.unique(np.floor_divide(cell, edge), axis=0))
     sift = cfg["detector"] == "sift3d"
-    n_oct = _n_octaves(cfg, pts, inten, cell, _tiles(cell, edge, halo)) if sift else None
-    origins = _grid_origins(cfg, pts, inten, cell, edge, _tiles(cell, edge, halo)) if sift else None
+    n_oct, origins = (_whole_cloud(cfg, pts, inten, cell, edge, _tiles(cell, edge, halo))
+                      if sift else (None, None))
     cap = int(cfg["max_keypoints"])
     items = ((corner, pts[ext], inten[ext], cell[ext])
              for corner, _, ext in _tiles(cell, edge, halo))
