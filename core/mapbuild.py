@@ -223,10 +223,9 @@ def trainingset_stage(ctx: BuildContext, cloud_xyz: np.ndarray, kp_xyz: np.ndarr
                      ctx.work / "lift" / f"{i:06d}.npz", _hash(lift_key, *view)))
     cached = [(_cached(pp, pk), _cached(lp, lk) if lift_on else None)
               for pp, pk, lp, lk in keys]
-    todo = [i for i, (got, lifted) in enumerate(cached)
-            if got is None or (lifted is None and lift_on)]
+    missing = [got is None or (lifted is None and lift_on) for got, lifted in cached]
     computed = ctx.par.imap(image_task, (_image_task(ctx.train[i], cached[i], lift_on)
-                                         for i in todo),
+                                         for i in range(len(cached)) if missing[i]),
                             {"cloud_xyz": cloud_xyz, "kp_xyz": kp_xyz, "cfg": cfg},
                             threads=2)  # in-process: SIFT and the z-buffer release the GIL
     descs, kp3s, imgs = [], [], []
@@ -235,7 +234,7 @@ def trainingset_stage(ctx: BuildContext, cloud_xyz: np.ndarray, kp_xyz: np.ndarr
     n = len(ctx.train)
     for i, (got, lifted) in enumerate(cached):
         ctx.say("training pairs", 0.3 + 0.4 * i / n)
-        if got is None or (lifted is None and lift_on):
+        if missing[i]:
             new_got, new_lifted = next(computed)  # a task computes what the cache lacks
             if got is None and new_got is not None:
                 got = new_got
