@@ -163,9 +163,11 @@ class LocalizeResponse(BaseModel):
         "min_confidence, else the map's (chosen at build for <= 1 % false successes on its "
         "calibration images; 0.5 for heuristic maps); null when no pose was found")
     position_sigma_m: float | None = Field(
-        default=None, description="estimated RMS camera-centre error, metres (pose covariance, "
-        "scaled at map build so that it covers about 68 % of the errors; uncalibrated for "
-        "heuristic maps); null on failure")
+        default=None, description="estimated RMS camera-centre error, metres (the pose "
+        "covariance's sigma, scaled and with a floor added at map build so that it covers "
+        "about 68 % of the errors of the map's calibration images; uncalibrated for heuristic "
+        "maps). Errors the map's own images cannot show (the query's reference disagreeing "
+        "with the scan) are not in it; null on failure")
     rotation_sigma_deg: float | None = Field(
         default=None, description="estimated RMS rotation error, degrees (as position_sigma_m)")
     refined: bool = Field(

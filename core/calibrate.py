@@ -12,6 +12,12 @@ then localizes calibration images, each with a known answer:
   0.10 m / 5 deg of them),
 - ``crop``: ``crops_per_image`` random crops of each (``crop_fraction`` of the image side,
   intrinsics shifted): fewer, clustered matches, the regime where poses go wrong,
+- ``degraded``: ``degraded_per_image`` copies of each, blurred (``degrade_blur_px``), darkened
+  (``degrade_exposure``) and noisier: the whole view with weaker evidence, as a query taken in
+  worse conditions than the scan's images (good when within the thresholds),
+- ``occluded``: ``occluded_per_image`` copies of each with a random rectangle of
+  ``occlude_fraction`` of the area filled with the image's mean colour: the whole view with
+  part of it not in the map, as people or moved furniture do,
 - ``shuffle``: each held-out image cut into ``tiles`` x ``tiles`` blocks and permuted with no
   block in place: the scene's own texture in a geometry that exists nowhere (always wrong),
 - ``foreign``: ``foreign_images`` renderings of synthetic rooms (core.synthetic, seeds from
@@ -20,7 +26,10 @@ then localizes calibration images, each with a known answer:
 The logistic model is fitted on the posed results, the success threshold chosen as the lowest
 (at least 0.5) at which at most ``max_false_success`` of the calibration images reaching it
 have a wrong pose (core.confidence.success_threshold), and
-the sigma scales so that 68 % of the good poses' errors fall within 1 sigma.
+the sigma scales and floors (core.confidence.fit_sigma) so that 68 % of the good poses'
+errors fall within 1 sigma. The degraded and occluded copies are the full view with less
+evidence, as real queries are; without them weak evidence is seen only in crops, and full
+views far from the training frames were refused for looking like one (README, Trust).
 """
 
 from __future__ import annotations
@@ -60,6 +69,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "fit_max_samples": 200_000,  # rows of the fold matcher's fit
     "crops_per_image": 3,
     "crop_fraction": [0.3, 0.6],  # crop side / image side, uniform in this range
+    "degraded_per_image": 2,
+    "degrade_blur_px": [1.5, 3.0],  # Gaussian blur sd range of a degraded copy, pixels
+    "degrade_exposure": [0.45, 0.8],  # its brightness gain range
+    "occluded_per_image": 2,
+    "occlude_fraction": [0.4, 0.7],  # share of the image's area an occluder covers
     "shuffles_per_image": 1,
     "tiles": 8,                # shuffle grid: tiles x tiles blocks
     "foreign_images": 40,      # synthetic rooms of other seeds, 10 views per room
@@ -86,6 +100,20 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         raise InvalidInputError("calibrate.crop_fraction must be [lo, hi] in [0.05, 1]")
     if not 0.0 <= float(cfg["max_false_success"]) < 1.0:
         raise InvalidInputError("calibrate.max_false_success must be in [0, 1)")
+    for key in ("crops_per_image", "degraded_per_image", "occluded_per_image",
+                "shuffles_per_image", "foreign_images"):
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InvalidInputError(f"calibrate.{key} must be an integer >= 0, got {v!r}")
+    for key in ("degrade_blur_px", "degrade_exposure", "occlude_fraction"):
+        v = cfg[key]
+        if (not isinstance(v, list | tuple) or len(v) != 2
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+                or not 0.0 <= v[0] <= v[1]):
+            raise InvalidInputError(f"calibrate.{key} must be [lo, hi] with 0 <= lo <= hi")
+    if cfg["occlude_fraction"][1] >= 1.0 or cfg["degrade_exposure"][0] <= 0.0:
+        raise InvalidInputError("calibrate.occlude_fraction must stay below 1 and "
+                                "calibrate.degrade_exposure above 0")
     if int(cfg["tiles"]) < 2:
         raise InvalidInputError("calibrate.tiles must be >= 2")
 
@@ -184,6 +212,28 @@ def crop_view(img: np.ndarray, cam: Camera, rng: np.random.Generator, frac: Sequ
             Camera(cam.fx, cam.fy, cam.cx - x0, cam.cy - y0, w, h))
 
 
+def degrade(img: np.ndarray, rng: np.random.Generator, cfg: Mapping[str, Any]) -> np.ndarray:
+    """``img`` blurred, darkened and noisier (``degrade_*`` of the calibrate config)."""
+    from core.realistic import photometric
+
+    return photometric(img, rng, {"exposure": cfg["degrade_exposure"], "white_balance": 0.1,
+                                  "blur_sigma_px": cfg["degrade_blur_px"], "noise_sd": 4.0})
+
+
+def occlude(img: np.ndarray, rng: np.random.Generator, frac: Sequence[float]) -> np.ndarray:
+    """``img`` with a random axis-aligned rectangle of ``frac`` [lo, hi] of its area (aspect
+    1:2 to 2:1, inside the image) filled with the image's mean colour."""
+    h, w = img.shape[:2]
+    area = rng.uniform(float(frac[0]), float(frac[1])) * h * w
+    aspect = math.exp(rng.uniform(-math.log(2.0), math.log(2.0)))
+    rw = int(min(w, max(1.0, math.sqrt(area * aspect))))
+    rh = int(min(h, max(1.0, area / rw)))
+    x0, y0 = int(rng.integers(0, w - rw + 1)), int(rng.integers(0, h - rh + 1))
+    out = img.copy()
+    out[y0:y0 + rh, x0:x0 + rw] = img.reshape(-1, img.shape[2]).mean(axis=0).astype(img.dtype)
+    return out
+
+
 def shuffle_tiles(img: np.ndarray, tiles: int, rng: np.random.Generator) -> np.ndarray:
     """``img`` cut into tiles x tiles blocks (the remainder cropped) and permuted so that no
     block stays in place."""
@@ -240,6 +290,8 @@ def samples(train: Sequence[SceneImage], hold: np.ndarray, cfg: Mapping[str, Any
             ) -> Iterator[Sample]:
     """The calibration images (module docstring), deterministic by ``cfg["seed"]``."""
     rng = np.random.default_rng(int(cfg["seed"]))
+    # the view-wide kinds draw from their own stream: the crops stay those of maps before them
+    rng_view = np.random.default_rng([int(cfg["seed"]), 1])
     for i in hold:
         im = train[int(i)]
         img = load_image(im.path)
@@ -247,6 +299,11 @@ def samples(train: Sequence[SceneImage], hold: np.ndarray, cfg: Mapping[str, Any
         for _ in range(int(cfg["crops_per_image"])):
             c_img, c_cam = crop_view(img, im.camera, rng, cfg["crop_fraction"])
             yield "crop", c_img, c_cam, im.cam_from_world
+        for _ in range(int(cfg["degraded_per_image"])):
+            yield "degraded", degrade(img, rng_view, cfg), im.camera, im.cam_from_world
+        for _ in range(int(cfg["occluded_per_image"])):
+            yield ("occluded", occlude(img, rng_view, cfg["occlude_fraction"]), im.camera,
+                   im.cam_from_world)
         for _ in range(int(cfg["shuffles_per_image"])):
             yield "shuffle", shuffle_tiles(img, int(cfg["tiles"]), rng), im.camera, None
     for img, cam in foreign_images(int(cfg["foreign_images"]), train[0].camera):
@@ -302,7 +359,9 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
     records = [{"kind": kind, "good": bool(gd), "position_error_m": _num(pe),
                 "rotation_error_deg": _num(re_),
                 "confidence": cal.probability(q) if q is not None else 0.0,
-                "features": q.features() if q is not None else None}
+                "features": q.features() if q is not None else None,
+                "position_sigma_m": _num(q.position_sigma_m) if q is not None else None,
+                "rotation_sigma_deg": _num(q.rotation_sigma_deg) if q is not None else None}
                for kind, gd, pe, re_, q in zip(kinds, good, pos_err, rot_err, qualities,
                                                strict=True)]
     return replace(cal, stats=cal.stats | {"records": records})

@@ -16,8 +16,11 @@ at fixed other evidence. Maps built before calibration existed use the hand-set 
 Uncertainty: ``pose_covariance`` is the Gauss-Newton covariance of (rotation, translation)
 over the inliers, ``sigma^2 (J^T J)^-1`` with ``sigma^2`` the residual variance;
 ``camera_sigmas`` turns it into the RMS camera-centre error (m, ``sqrt(trace)``) and RMS
-rotation error (deg). The calibration scales both so that, on its images, the reported sigma
-covers the actual error in 68 % of cases.
+rotation error (deg). The calibration turns each into ``sqrt((scale * raw)^2 + floor^2)``:
+the covariance's share of the error (which shrinks with more and wider-spread inliers) plus
+a floor for what no residual shows (the map's own error, a query far from the training
+views), fitted on its good poses (``fit_sigma``) so that the reported sigma covers the
+actual error in 68 % of them. Maps calibrated before the floor existed have floor 0.
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ FEATURES: dict[str, int] = {
     "coverage": +1,
     "mean_probability": +1,
     "log_rel_sigma": -1,
+    "log_angular_spread": +1,
 }
 
 
@@ -57,7 +61,10 @@ class PoseQuality:
     """Evidence for one pose from its learned matches. ``rmse_px`` over the inliers, in the
     pixels the pose threshold ``threshold_px`` is given in; ``coverage`` in [0, 1];
     ``position_sigma_m`` / ``rotation_sigma_deg`` the uncalibrated covariance sigmas;
-    ``median_depth_m`` of the inliers in the camera."""
+    ``median_depth_m`` of the inliers in the camera; ``angular_spread_rad`` the RMS angle of
+    the inliers' viewing rays from their mean ray (radians): how wide a part of the view the
+    inliers span, whatever the image's size (a narrow view leaves rotation and translation
+    ambiguous: a crop's poses go wrong at inlier counts a full frame's do not)."""
 
     num_inliers: int
     num_matches: int
@@ -68,6 +75,7 @@ class PoseQuality:
     position_sigma_m: float
     rotation_sigma_deg: float
     median_depth_m: float
+    angular_spread_rad: float = 0.0
 
     def features(self) -> dict[str, float]:
         """The model's inputs, by name (``FEATURES``); all finite."""
@@ -79,6 +87,7 @@ class PoseQuality:
             "coverage": self.coverage,
             "mean_probability": self.mean_probability,
             "log_rel_sigma": math.log(min(max(rel, 1e-9), 1e3)),
+            "log_angular_spread": math.log(min(max(self.angular_spread_rad, 1e-4), math.pi)),
         }
 
 
@@ -135,13 +144,20 @@ def pose_quality(pose: Pose, points2d: np.ndarray, points3d: np.ndarray,
              + np.clip((uv[:, 1] / camera.height * GRID).astype(int), 0, GRID - 1))
     depth = (points3d[inl] @ pose.R.T + pose.t)[:, 2]
     pos_sigma, rot_sigma = camera_sigmas(pose, pose_covariance(pose, uv, points3d[inl], camera))
+    rays = np.column_stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy,
+                            np.ones(n)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    mean_ray = rays.mean(axis=0)
+    mean_ray /= np.linalg.norm(mean_ray)
+    angles = np.arccos(np.clip(rays @ mean_ray, -1.0, 1.0))
     return PoseQuality(
         num_inliers=n, num_matches=len(points2d),
         rmse_px=float(np.sqrt(np.mean(e[inl] ** 2))), threshold_px=float(threshold_px),
         coverage=len(np.unique(cells)) / GRID**2,
         mean_probability=float(np.mean(probability[inl])),
         position_sigma_m=pos_sigma, rotation_sigma_deg=rot_sigma,
-        median_depth_m=float(np.median(depth)))
+        median_depth_m=float(np.median(depth)),
+        angular_spread_rad=float(np.sqrt(np.mean(angles**2))))
 
 
 def _floats(d: Mapping[str, Any], key: str, n: int | None = None) -> np.ndarray:
@@ -169,6 +185,8 @@ class Calibration:
     position_sigma_scale: float
     rotation_sigma_scale: float
     stats: dict[str, Any] = field(default_factory=dict)
+    position_sigma_floor_m: float = 0.0
+    rotation_sigma_floor_deg: float = 0.0
 
     def probability(self, q: PoseQuality) -> float:
         """Calibrated confidence in [0, 1] of one pose."""
@@ -179,8 +197,10 @@ class Calibration:
 
     def sigmas(self, q: PoseQuality) -> tuple[float, float]:
         """Calibrated (position sigma m, rotation sigma deg) of one pose."""
-        return (q.position_sigma_m * self.position_sigma_scale,
-                q.rotation_sigma_deg * self.rotation_sigma_scale)
+        return (math.hypot(q.position_sigma_m * self.position_sigma_scale,
+                           self.position_sigma_floor_m),
+                math.hypot(q.rotation_sigma_deg * self.rotation_sigma_scale,
+                           self.rotation_sigma_floor_deg))
 
     def to_dict(self) -> dict[str, Any]:
         return {"definition": DEFINITION, "model": "logistic", "features": list(self.features),
@@ -188,7 +208,9 @@ class Calibration:
                 "coef": self.coef.tolist(), "intercept": self.intercept,
                 "success_threshold": self.success_threshold,
                 "position_sigma_scale": self.position_sigma_scale,
-                "rotation_sigma_scale": self.rotation_sigma_scale, "stats": self.stats}
+                "rotation_sigma_scale": self.rotation_sigma_scale,
+                "position_sigma_floor_m": self.position_sigma_floor_m,
+                "rotation_sigma_floor_deg": self.rotation_sigma_floor_deg, "stats": self.stats}
 
     @classmethod
     def from_dict(cls, d: object) -> Calibration:
@@ -206,9 +228,13 @@ class Calibration:
         sig = _floats(d, "position_sigma_scale", 1), _floats(d, "rotation_sigma_scale", 1)
         if not 0.0 <= num[1][0] <= 1.0:
             raise MapFormatError("map calibration: success_threshold must be in [0, 1]")
+        floors = [_floats(d, key, 1)[0] if key in d else 0.0  # absent before the floor model
+                  for key in ("position_sigma_floor_m", "rotation_sigma_floor_deg")]
+        if min(floors) < 0:
+            raise MapFormatError("map calibration: sigma floors must be >= 0")
         return cls(tuple(names), _floats(d, "mean", k), scale, _floats(d, "coef", k),
                    float(num[0][0]), float(num[1][0]), float(sig[0][0]), float(sig[1][0]),
-                   dict(d.get("stats") or {}))
+                   dict(d.get("stats") or {}), float(floors[0]), float(floors[1]))
 
 
 def _fit_logistic(X: np.ndarray, y: np.ndarray, names: list[str], c: float
@@ -254,6 +280,28 @@ def success_threshold(confidence: np.ndarray, wrong: np.ndarray, max_false_succe
         max(floor, np.nextafter(c[k], 2.0)))
 
 
+def fit_sigma(raw: np.ndarray, err: np.ndarray, quantile: float = COVERAGE_QUANTILE
+              ) -> tuple[float, float]:
+    """(scale, floor) of ``sigma = sqrt((scale * raw)^2 + floor^2)`` from the uncalibrated
+    sigmas ``raw`` (N,) and actual errors ``err`` (N,) of good poses (same unit; non-finite
+    pairs ignored): the pair of most likelihood with the error the norm of an isotropic 3D
+    Gaussian of RMS norm sigma, then both scaled by one factor so that ``quantile`` of the
+    errors lie within 1 sigma. (1.0, 0.0) when no pair is finite."""
+    ok = np.isfinite(raw) & np.isfinite(err) & (raw > 0)
+    raw, err = raw[ok], np.maximum(err[ok], 1e-12)
+    if len(raw) == 0:
+        return 1.0, 0.0
+    a = np.geomspace(1e-2, 1e2, 161)[:, None, None]  # scale candidates
+    top = float(np.quantile(err, 0.9))
+    b = np.concatenate([[0.0], np.geomspace(top * 1e-2, top, 60)])[None, :, None]
+    var = (a * raw[None, None, :]) ** 2 + b**2  # sigma^2: per-axis variance sigma^2 / 3
+    nll = np.sum(1.5 * np.log(var) + 1.5 * err**2 / var, axis=2)
+    i, j = np.unravel_index(int(np.argmin(nll)), nll.shape)
+    scale, floor = float(a[i, 0, 0]), float(b[0, j, 0])
+    k = float(np.quantile(err / np.hypot(scale * raw, floor), quantile))
+    return scale * k, floor * k
+
+
 def fit_calibration(qualities: Sequence[PoseQuality | None], good: np.ndarray,
                     position_error_m: np.ndarray, rotation_error_deg: np.ndarray,
                     regularization: float = 1.0, max_false_success: float = 0.01,
@@ -282,10 +330,8 @@ def fit_calibration(qualities: Sequence[PoseQuality | None], good: np.ndarray,
     ok = has & good & (conf >= thr)
     pos_raw = np.array([q.position_sigma_m if q is not None else np.nan for q in qualities])
     rot_raw = np.array([q.rotation_sigma_deg if q is not None else np.nan for q in qualities])
-    ratios = (np.asarray(position_error_m)[ok] / pos_raw[ok],
-              np.asarray(rotation_error_deg)[ok] / rot_raw[ok])
-    scales = [float(np.quantile(r[np.isfinite(r)], COVERAGE_QUANTILE))
-              if np.isfinite(r).any() else 1.0 for r in ratios]
+    pos_sig = fit_sigma(pos_raw[ok], np.asarray(position_error_m, float)[ok])
+    rot_sig = fit_sigma(rot_raw[ok], np.asarray(rotation_error_deg, float)[ok])
     success = has & (conf >= thr)
     fsr = float(np.mean(~good[success])) if success.any() else 0.0
     info = {"n_images": len(qualities), "n_good": int(good.sum()),
@@ -293,4 +339,5 @@ def fit_calibration(qualities: Sequence[PoseQuality | None], good: np.ndarray,
             "wrong_reaching_threshold": int((success & ~good).sum()),
             "success_rate_good": float(np.mean(conf[good] >= thr)) if good.any() else 0.0,
             "max_false_success": max_false_success, **(stats or {})}
-    return Calibration(tuple(kept), mean, scale, coef, b, thr, scales[0], scales[1], info)
+    return Calibration(tuple(kept), mean, scale, coef, b, thr, pos_sig[0], rot_sig[0], info,
+                       pos_sig[1], rot_sig[1])

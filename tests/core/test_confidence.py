@@ -12,6 +12,7 @@ from core.confidence import (
     PoseQuality,
     camera_sigmas,
     fit_calibration,
+    fit_sigma,
     pose_covariance,
     pose_quality,
     success_threshold,
@@ -80,6 +81,40 @@ def test_pose_quality_counts_inliers_and_coverage():
     clustered = pose_quality(pose, uv[:1] + rng.normal(0, 3, (40, 2)), np.repeat(X[:1], 40, 0),
                              np.full(40, 0.8), CAM, 8.0)
     assert clustered.coverage <= 2 / 64
+
+
+def test_angular_spread_is_small_for_a_narrow_view_and_size_free():
+    rng = np.random.default_rng(7)
+    pose, uv, X = _scene(200, rng)
+    wide = pose_quality(pose, uv, X, np.full(200, 0.8), CAM, 8.0)
+    near = np.linalg.norm(uv - [319.5, 239.5], axis=1) < 60  # the centre of the view only
+    narrow = pose_quality(pose, uv[near], X[near], np.full(int(near.sum()), 0.8), CAM, 8.0)
+    assert wide.angular_spread_rad > 3 * narrow.angular_spread_rad
+    # uniform over the 640 x 480 view at f 500: RMS angle ~ 0.4 rad
+    assert 0.3 < wide.angular_spread_rad < 0.5
+    # a crop of the centre: the same inliers, a smaller image, shifted intrinsics: same spread
+    crop = Camera(CAM.fx, CAM.fy, CAM.cx - 250, CAM.cy - 170, 140, 140)
+    cropped = pose_quality(pose, uv[near] - [250, 170], X[near], np.full(int(near.sum()), 0.8),
+                           crop, 8.0)
+    assert cropped.angular_spread_rad == pytest.approx(narrow.angular_spread_rad)
+    assert cropped.coverage > narrow.coverage  # what the grid coverage cannot tell
+    assert wide.features()["log_angular_spread"] > narrow.features()["log_angular_spread"]
+
+
+def test_sigma_floor_and_scale_are_recovered():
+    rng = np.random.default_rng(8)
+    raw = rng.uniform(0.002, 0.05, 600)
+    for scale, floor in ((2.0, 0.02), (1.5, 0.0), (0.0, 0.03)):
+        rms = np.hypot(scale * raw, floor)
+        err = np.linalg.norm(rng.normal(size=(600, 3)) * (rms / np.sqrt(3))[:, None], axis=1)
+        a, b = fit_sigma(raw, err)
+        sig = np.hypot(a * raw, b)
+        assert np.mean(err <= sig) == pytest.approx(0.68, abs=0.01)
+        # 1-sigma coverage holds on both halves of the raw sigmas, not only overall
+        lo = raw < np.median(raw)
+        assert abs(np.mean(err[lo] <= sig[lo]) - np.mean(err[~lo] <= sig[~lo])) < 0.1
+        assert b == pytest.approx(floor * 1.09, abs=0.006)
+    assert fit_sigma(np.array([np.nan]), np.array([0.01])) == (1.0, 0.0)
 
 
 def _quality(n: int, rmse: float, cov: float) -> PoseQuality:
@@ -163,9 +198,15 @@ def test_calibration_round_trips_and_rejects_malformed():
     again = Calibration.from_dict(cal.to_dict())
     assert again.probability(qs[0]) == cal.probability(qs[0])
     assert again.success_threshold == cal.success_threshold
+    assert again.sigmas(qs[0]) == cal.sigmas(qs[0])
+    # a map calibrated before the sigma floor: floor 0, the plain scale
+    old = {k: v for k, v in cal.to_dict().items() if "floor" not in k}
+    assert Calibration.from_dict(old).sigmas(qs[0])[0] == pytest.approx(
+        qs[0].position_sigma_m * cal.position_sigma_scale)
     for bad in ({"features": ["nope"]}, {**cal.to_dict(), "coef": [1.0]},
                 {**cal.to_dict(), "scale": [0.0] * len(cal.features)},
-                {**cal.to_dict(), "success_threshold": 2.0}, [1, 2]):
+                {**cal.to_dict(), "success_threshold": 2.0},
+                {**cal.to_dict(), "position_sigma_floor_m": -0.01}, [1, 2]):
         with pytest.raises(MapFormatError):
             Calibration.from_dict(bad)
 

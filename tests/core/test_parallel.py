@@ -24,9 +24,10 @@ from core.synthetic import make_demo_scene
 
 # 24 small views (dense enough that the calibration's fold map localizes its held-out views),
 # 2 cm cloud; a two-point grid for each matcher stage (grid tasks), 8 final trees (two
-# sub-forests), a calibration of 5 held-out views, 5 crops, 5 shuffles and 8 foreign images
-# (6 localization tasks) that fits a model: ~15-30 s a build on 2 busy cores (the 3D features,
-# computed in the parent process, are built once and copied to the other builds' work dirs)
+# sub-forests), a calibration of 5 held-out views, 5 crops, 5 degraded and 5 occluded copies,
+# 5 shuffles and 8 foreign images (9 localization tasks) that fits a model: ~15-30 s a build
+# on 2 busy cores (the 3D features, computed in the parent process, are built once and copied
+# to the other builds' work dirs)
 SCENE: dict[str, Any] = {"n_train": 24, "n_query": 1, "point_spacing": 0.02,
                          "image_size": [320, 240], "focal": 262.5}
 BUILD: dict[str, Any] = {
@@ -34,7 +35,8 @@ BUILD: dict[str, Any] = {
     "matcher": {"grid_max_samples": 8000,
                 "coarse": {"max_splits": [127, 255], "positive_weight": [4.0]},
                 "fine": {"n_trees": [8], "max_splits": [511, 1023], "positive_weight": [1.0]}},
-    "calibrate": {"foreign_images": 8, "crops_per_image": 1, "min_inliers": 5},
+    "calibrate": {"foreign_images": 8, "crops_per_image": 1, "degraded_per_image": 1,
+                  "occluded_per_image": 1, "min_inliers": 5},
 }
 
 
