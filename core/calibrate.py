@@ -69,10 +69,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "fit_max_samples": 200_000,  # rows of the fold matcher's fit
     "crops_per_image": 3,
     "crop_fraction": [0.3, 0.6],  # crop side / image side, uniform in this range
-    "degraded_per_image": 2,
+    "degraded_per_image": 3,
     "degrade_blur_px": [1.5, 3.0],  # Gaussian blur sd range of a degraded copy, pixels
     "degrade_exposure": [0.45, 0.8],  # its brightness gain range
-    "occluded_per_image": 2,
+    "occluded_per_image": 3,
     "occlude_fraction": [0.4, 0.7],  # share of the image's area an occluder covers
     "shuffles_per_image": 1,
     "tiles": 8,                # shuffle grid: tiles x tiles blocks
