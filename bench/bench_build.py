@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -75,8 +76,7 @@ def main() -> int:
     summary: dict[str, Any] = {}
     for n in names:
         secs = sorted(r["seconds"] for r in runs[n])
-        summary[n] = {"median_seconds": secs[len(secs) // 2] if len(secs) % 2 else
-                      (secs[len(secs) // 2 - 1] + secs[len(secs) // 2]) / 2, "seconds": secs}
+        summary[n] = {"median_seconds": statistics.median(secs), "seconds": secs}
     by_config: dict[str, set[str]] = {}
     for n in names:
         key = json.dumps(variants[n].get("config") or {}, sort_keys=True)

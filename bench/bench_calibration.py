@@ -1,7 +1,8 @@
 """Benchmark: confidence calibrations of one map against each other, on the same evidence.
 
     .venv/bin/python bench/bench_calibration.py MAP_DIR [MAP_DIR ...] --scene SCENE \
-        [--split query] [--every 1] [--crops 2] [--per-source 0] [--seed 0] \
+        [--split query] [--every 1] [--crops 2] [--per-source 0] [--sources A,B] \
+        [--exclude 7scenes] [--seed 0] \
         --out bench/results/calibration.json
 
 The maps must share their matcher, shortlist and lifted views (the same matcher.npz,
@@ -33,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from bench_outofmap import choose_sources, localize_ungated
 from common import add_scene_args, scene_images
 from outofmap_sources import SOURCES
 
@@ -41,15 +43,13 @@ from core.confidence import Calibration, PoseQuality
 from core.evaluate import truth_pose
 from core.io.mapio import load_map
 from core.io.scenes import load_image
-from core.localize import localize_image
 from core.metrics import expected_calibration_error, pose_errors
 
 SHARED = ("matcher.npz", "candidates.npz", "lifted.npz")
-OPEN_GATE = {"localize": {"min_confidence": 0.0}}
 
 
 def _evidence(m: Any, img: np.ndarray, cam: Any, gt: Any) -> dict[str, Any]:
-    res = localize_image(m, img, cam, OPEN_GATE)
+    res, _ = localize_ungated(m, img, cam, None)  # the pose even where the gate refuses it
     q = res.quality if res.success else None
     pe, re_ = (pose_errors(gt, res.cam_from_world if res.success else None)
                if gt is not None else (math.inf, math.inf))
@@ -70,7 +70,7 @@ def collect(map_dir: str, a: argparse.Namespace) -> dict[str, list[dict[str, Any
         for _ in range(a.crops):
             c_img, c_cam = crop_view(img, im.camera, rng, (0.3, 0.6))
             out["crop"].append({"name": im.file} | _evidence(m, c_img, c_cam, gt))
-    for name in [s for s in SOURCES if s not in a.exclude and SOURCES[s].available()]:
+    for name in choose_sources(a)[0]:
         for img_name, img, cam in SOURCES[name].generate(a.per_source, a.seed):
             out["out"].append({"name": f"{name}/{img_name}"} | _evidence(m, img, cam, None))
     return out
@@ -107,7 +107,9 @@ def main() -> int:
     add_scene_args(ap)
     ap.add_argument("--crops", type=int, default=2)
     ap.add_argument("--per-source", type=int, default=0)
-    ap.add_argument("--exclude", nargs="*", default=[])
+    ap.add_argument("--sources", default=",".join(SOURCES),
+                    help="comma-separated out-of-map sources (bench/outofmap_sources.py)")
+    ap.add_argument("--exclude", default="", help="comma-separated sources to leave out")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     a = ap.parse_args()
