@@ -26,8 +26,9 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
     from core.io.importers.twelvescenes import scene_root
 
     if scene_root(Path(a.src)) is not None:
-        if not (a.color_baseline and a.icp_reference):
-            raise InvalidInputError("--no-color-baseline and --no-icp-reference are 7-Scenes "
+        if not (a.color_baseline and a.color_rotation and a.icp_reference):
+            raise InvalidInputError("--no-color-baseline, --no-color-rotation and "
+                                    "--no-icp-reference are 7-Scenes "
                                     "options: a 12-Scenes scene has registered depth and no "
                                     "ICP references")
         return cmd_import_12scenes(a)
@@ -35,7 +36,7 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
     query = parse_slice(a.query) if a.query is not None else None
     rep = import_7scenes(Path(a.src), Path(a.scene), train, query,
                          voxel_size=a.voxel_size, color_baseline=a.color_baseline,
-                         progress=console_progress())
+                         color_rotation=a.color_rotation, progress=console_progress())
     out = dict(rep.__dict__)
     if a.icp_reference:
         from core.io.importers.reference import add_icp_references
@@ -104,6 +105,9 @@ def add_import_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
                         "depth aligned to the cloud by ICP; evaluate --reference map_icp)")
     s.add_argument("--no-color-baseline", dest="color_baseline", action="store_false",
                    help="ignore the IR-RGB baseline: write the depth-camera pose")
+    s.add_argument("--no-color-rotation", dest="color_rotation", action="store_false",
+                   help="translation-only colour registration (tx, ty and intrinsics; no "
+                        "rotation or tz), as imports before the rigid model")
     s.set_defaults(fn=cmd_import_7scenes)
     s = sub.add_parser("import-tum", help="fuse a TUM RGB-D sequence into a scene dir")
     s.add_argument("src", help="an extracted rgbd_dataset_freiburgN_... folder")

@@ -1,26 +1,35 @@
 """Colour-to-depth registration of Kinect RGB-D frames (7-Scenes).
 
 Colour and depth are not registered. The colour camera is modelled as a pinhole
-(fx, fy, cx, cy) with the depth camera's orientation and its centre displaced by a small
-baseline: ``x_colour = x_depth + (tx, ty, 0)`` (metres, depth camera axes). A depth pixel
-(u, v) at depth z therefore lands at ``u_c = fx * ((u - 320) / 585 + tx / z) + cx`` (same for
-v with fy, cy, ty) in the colour image. ``measure_color_registration`` fits these parameters
-by aligning depth discontinuities with colour-image edges (truncated chamfer distance to
-Canny edges, coarse grid over (cx, cy) then Nelder-Mead over all parameters).
+(fx, fy, cx, cy) rigidly mounted beside the depth camera: ``x_colour = R x_depth + t``
+(``rotation`` the rotation vector of R, radians; ``t = (tx, ty, tz)`` metres; depth camera
+axes). A depth pixel (u, v) at depth z is the point ``z ((u - 320) / 585, (v - 240) / 585, 1)``
+of the depth camera, which lands at ``(fx X / Z + cx, fy Y / Z + cy)`` of its colour-camera
+coordinates (X, Y, Z). ``measure_color_registration`` fits these parameters by aligning depth
+discontinuities with colour-image edges (truncated chamfer distance to Canny edges): a coarse
+grid over (cx, cy), Nelder-Mead over the pinhole and (tx, ty), then over all nine parameters.
 
-Measured on redkitchen (36 frames, 0-699 every 20th): fx = fy = 526.2, cx = 321.9,
-cy = 235.7 px, (tx, ty) = (-2.9, +0.8) cm, mean edge distance 2.24 px. A parallax-free
-model (baseline fixed to 0, the README's model) fits best at f = 530.0, cx = 311.9,
-cy = 238.6 px with 2.42 px (README figure 525 / 315.5 / 237.3: 2.70 px); its best cx drifts
-from 308 px for edges at 1 m to 316 px at 3 m, which is the ~3 cm Kinect IR-RGB baseline.
-Held-out frames confirm it (2.37 vs 2.55 px, 2.13 vs 2.30 px), and so does multi-view
-colour consistency of the fused cloud (mean grey std per 2 cm voxel, 55 frames): baseline
+Measured on redkitchen (36 frames, 0-699 every 20th; held out: the 32 frames 10-692 every
+22nd): the rigid model fits fx = fy = 530.0, cx = 317.9, cy = 234.8 px, t = (-2.4, +0.4, +1.0)
+cm, rotation (-0.19, +0.20, +0.43) deg about the depth camera's x, y, z axes (z: a roll about
+the optical axis), held-out edge distance 1.96 px. The translation-only model (R = I, tz = 0:
+fx = fy = 526.2, cx = 321.9, cy = 235.7 px, (tx, ty) = (-2.9, +0.8) cm) leaves 2.14 px: it
+cannot express the roll, which moves the image corners by ~2.5 px. The roll is stable across
+frame sets (0.43-0.47 deg fitted on 16 frames of 0-549 or of 150-699, both 1.97 px held out);
+pitch and yaw trade against the principal point (0.1 deg of yaw moves the image like ~0.9 px
+of cx) and tz against the focal length, so those come out within ~0.4 deg and ~1 cm of each
+other from set to set: the fit pins down their combination (the pixel mapping), weakly the
+parts (only the image's perspective separates them). A parallax-free model (t = 0, R = I,
+the README's model) fits best at f = 530.0, cx = 311.9, cy = 238.6 px with 2.42 px (README
+figure 525 / 315.5 / 237.3: 2.70 px); its best cx drifts from 308 px for edges at 1 m to 316 px
+at 3 m, which is the ~3 cm Kinect IR-RGB baseline. Multi-view colour consistency of the
+fused cloud (mean grey std per 2 cm voxel, 55 frames) agreed for the translation-only model:
 12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -36,7 +45,8 @@ WIDTH, HEIGHT = 640, 480
 
 @dataclass(frozen=True)
 class ColorRegistration:
-    """Colour camera in the depth camera's frame: pinhole (px) plus baseline (tx, ty) metres."""
+    """Colour camera in the depth camera's frame: pinhole (px), translation (tx, ty, tz)
+    metres and ``rotation`` (rotation vector, radians) with ``x_colour = R x_depth + t``."""
 
     fx: float
     fy: float
@@ -44,24 +54,64 @@ class ColorRegistration:
     cy: float
     tx: float = 0.0
     ty: float = 0.0
+    tz: float = 0.0
+    rotation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def R(self) -> np.ndarray:
+        """(3, 3) colour_from_depth rotation."""
+        return cv2.Rodrigues(np.asarray(self.rotation, np.float64).reshape(3, 1))[0]
+
+    @property
+    def t(self) -> np.ndarray:
+        """(3,) metres: the depth camera's origin in colour-camera coordinates."""
+        return np.array([self.tx, self.ty, self.tz], np.float64)
+
+    @property
+    def rigid(self) -> bool:
+        """Whether the model has a rotation or tz (beyond the translation-only model)."""
+        return self.tz != 0.0 or any(r != 0.0 for r in self.rotation)
 
     def camera(self, width: int = WIDTH, height: int = HEIGHT) -> Camera:
         return Camera(self.fx, self.fy, self.cx, self.cy, width, height)
 
     def color_pose(self, depth_pose: Pose) -> Pose:
         """cam_from_world of the colour camera from the depth camera's."""
-        return Pose(depth_pose.R, depth_pose.t + np.array([self.tx, self.ty, 0.0]))
+        R = self.R
+        return Pose(R @ depth_pose.R, R @ depth_pose.t + self.t)
+
+    def depth_pose(self, color_pose: Pose) -> Pose:
+        """cam_from_world of the depth camera from the colour camera's (color_pose inverse)."""
+        R = self.R
+        return Pose(R.T @ color_pose.R, R.T @ (color_pose.t - self.t))
+
+    def map_rays(self, xn: np.ndarray, yn: np.ndarray, z: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised depth rays (xn, yn) at depth z m (same shapes, z > 0) -> colour pixels
+        (u_c, v_c), in the inputs' float dtype. Points behind the colour camera give NaN."""
+        dt = np.result_type(xn, yn, z)
+        if not self.rigid:  # the translation-only model, as written before rotations
+            return (self.fx * (xn + dt.type(self.tx) / z) + self.cx,
+                    self.fy * (yn + dt.type(self.ty) / z) + self.cy)
+        R, t = self.R.astype(dt), self.t.astype(dt)
+        X, Y = xn * z, yn * z
+        xc = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * z + t[0]
+        yc = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * z + t[1]
+        zc = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * z + t[2]
+        zc = np.where(zc > 0, zc, dt.type(np.nan))
+        return self.fx * xc / zc + self.cx, self.fy * yc / zc + self.cy
 
     def color_pixels(self, u: np.ndarray, v: np.ndarray, z: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
         """Depth pixels (u, v) px at depth z m (same shapes) -> colour pixels (u_c, v_c)."""
-        uc = self.fx * ((u - DEPTH_CX) / DEPTH_F + self.tx / z) + self.cx
-        vc = self.fy * ((v - DEPTH_CY) / DEPTH_F + self.ty / z) + self.cy
-        return uc, vc
+        return self.map_rays((u - DEPTH_CX) / DEPTH_F, (v - DEPTH_CY) / DEPTH_F, z)
 
 
 #: Measured on redkitchen (see module docstring); used when measurement is off or fails.
-DEFAULT_REGISTRATION = ColorRegistration(526.2, 526.2, 321.9, 235.7, -0.029, 0.008)
+DEFAULT_REGISTRATION = ColorRegistration(530.05, 530.05, 317.86, 234.82, -0.0238, 0.0041, 0.0101,
+                                         (-0.003336, 0.003546, 0.007521))
+#: The translation-only model fitted on the same frames (R = I, tz = 0).
+DEFAULT_REGISTRATION_TRANSLATION = ColorRegistration(526.2, 526.2, 321.9, 235.7, -0.029, 0.008)
 #: The same data fitted without baseline (parallax-free colour camera).
 DEFAULT_REGISTRATION_NO_BASELINE = ColorRegistration(530.0, 530.0, 311.9, 238.6)
 
@@ -98,14 +148,26 @@ def _edge_cost(reg: ColorRegistration, data: list[tuple[np.ndarray, np.ndarray]]
     return total / count if count else float("inf")
 
 
+def _nelder_mead(cost: Callable[[np.ndarray], float], start: np.ndarray, steps: np.ndarray
+                 ) -> np.ndarray:
+    simplex = np.vstack([start, start + np.diag(steps)])
+    res = minimize(cost, start, method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "xatol": 0.02, "fatol": 1e-5,
+                            "maxiter": 4000})
+    return np.asarray(res.x)
+
+
 def measure_color_registration(frames: Iterable[tuple[np.ndarray, np.ndarray]],
-                               baseline: bool = True) -> tuple[ColorRegistration, float]:
+                               baseline: bool = True, rigid: bool = True
+                               ) -> tuple[ColorRegistration, float]:
     """Fit the colour registration on ``frames``; returns (registration, mean edge px).
 
     ``frames``: (colour (480, 640, 3) uint8 BGR, depth (480, 640) metres, 0 = invalid)
     pairs, e.g. from ``sevenscenes.read_frame`` (an iterator is consumed one frame at a time).
-    Raises InvalidInputError on other shapes or if the frames have too few depth
-    discontinuities (< 500).
+    ``baseline`` False: the parallax-free pinhole (t = 0, R = I); else the pinhole with
+    (tx, ty), then with ``rigid`` the full transform (rotation, tz) from there. Raises
+    InvalidInputError on other shapes or if the frames have too few depth discontinuities
+    (< 500).
     """
     data = []
     for color, z in frames:
@@ -122,20 +184,28 @@ def measure_color_registration(frames: Iterable[tuple[np.ndarray, np.ndarray]],
             for cx in np.arange(306.0, 334.1, 2.0) for cy in np.arange(226.0, 254.1, 2.0)]
     _, cx0, cy0 = min(grid)
 
+    # q: f, cx, cy px; tx, ty, tz cm; rotation vector in 0.1 deg (steps of similar effect)
     def unpack(q: np.ndarray) -> ColorRegistration:
-        tx, ty = (q[3] / 100.0, q[4] / 100.0) if baseline else (0.0, 0.0)
-        return ColorRegistration(float(q[0]), float(q[0]), float(q[1]), float(q[2]), tx, ty)
+        q = np.r_[q, np.zeros(9 - len(q))]
+        if not baseline:
+            q[3:] = 0.0
+        rot = tuple(float(r) for r in np.radians(q[6:9] / 10.0))
+        return ColorRegistration(float(q[0]), float(q[0]), float(q[1]), float(q[2]),
+                                 q[3] / 100.0, q[4] / 100.0, q[5] / 100.0,
+                                 (rot[0], rot[1], rot[2]))
 
     def cost(q: np.ndarray) -> float:
-        # plausible bounds: f 490-560 px, centre within 30 px, baseline within 6 cm
+        # plausible bounds: f 490-560 px, centre within 30 px, translation within 6 cm,
+        # rotation within 3 deg per axis
         if abs(q[0] - 525) > 35 or abs(q[1] - 320) > 30 or abs(q[2] - 240) > 30 or (
-                baseline and max(abs(q[3]), abs(q[4])) > 6):
+                np.any(np.abs(q[3:6]) > 6)) or np.any(np.abs(q[6:9]) > 30):
             return 1e9
         return _edge_cost(unpack(q), data)
 
-    start = np.array([f0, cx0, cy0, 0.0, 0.0][: 5 if baseline else 3])
-    simplex = np.vstack([start, start + np.diag([5.0, 3.0, 3.0, -2.0, -2.0][: len(start)])])
-    res = minimize(cost, start, method="Nelder-Mead",
-                   options={"initial_simplex": simplex, "xatol": 0.02, "fatol": 1e-5,
-                            "maxiter": 2000})
-    return unpack(res.x), float(res.fun)
+    n = 5 if baseline else 3
+    q = _nelder_mead(cost, np.array([f0, cx0, cy0, 0.0, 0.0][:n]),
+                     np.array([5.0, 3.0, 3.0, -2.0, -2.0][:n]))
+    if baseline and rigid:
+        q = _nelder_mead(cost, np.r_[q, np.zeros(4)],
+                         np.array([2.0, 1.5, 1.5, 0.5, 0.5, 1.0, 2.0, 2.0, 2.0]))
+    return unpack(q), cost(q)

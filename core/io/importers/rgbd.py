@@ -96,7 +96,7 @@ def frame_points(color: np.ndarray, z: np.ndarray, pose: Pose, reg: ColorRegistr
 
     ``color`` (H, W, 3) BGR, ``z`` (h, w) metres (0 = invalid) from ``depth_cam``, ``pose``
     the depth camera's cam_from_world. Colour is sampled bilinearly at the registered pixel
-    ``u_c = reg.fx * ((u - cx) / fx + reg.tx / z) + reg.cx`` (v likewise); depth pixels
+    (``reg.map_rays``: the depth point in the colour camera, projected); depth pixels
     landing outside the colour image are dropped.
     """
     if z.shape != (depth_cam.height, depth_cam.width):
@@ -105,9 +105,10 @@ def frame_points(color: np.ndarray, z: np.ndarray, pose: Pose, reg: ColorRegistr
     un, vn = depth_rays(depth_cam)
     h, w = color.shape[:2]
     zz = np.where(z > 0, z, np.float32(1.0))
-    uc = (reg.fx * (un + np.float32(reg.tx) / zz) + reg.cx).astype(np.float32)
-    vc = (reg.fy * (vn + np.float32(reg.ty) / zz) + reg.cy).astype(np.float32)
-    m = valid_mask(z) & (uc >= 0) & (uc <= w - 1) & (vc >= 0) & (vc <= h - 1)
+    uc, vc = reg.map_rays(un, vn, zz)
+    uc, vc = uc.astype(np.float32), vc.astype(np.float32)
+    with np.errstate(invalid="ignore"):  # NaN: behind the colour camera
+        m = valid_mask(z) & (uc >= 0) & (uc <= w - 1) & (vc >= 0) & (vc <= h - 1)
     rgb = cv2.remap(color, uc, vc, cv2.INTER_LINEAR)[m][:, ::-1].astype(np.float32)
     zm = z[m].astype(np.float64)
     xc, yc = un[m] * zm, vn[m] * zm

@@ -21,12 +21,14 @@ Colour and depth are not registered: the colour camera model, its fit
 (``measure_color_registration``) and the measured figures are documented in
 ``core.io.importers.registration``.
 
-Default (``color_baseline=True``): the scene's colour camera pose is the depth pose shifted by
-(tx, ty, 0) with the measured intrinsics. Measured on the development split (fast preset,
-same code otherwise): the parallax-free fit (f = 530.8, cx = 311.5, cy = 238.6, depth pose)
-gives median 4.9 cm / 1.53 deg, with a -2.7 cm forward bias that its 1 % larger focal length
-explains; the baseline model gives 4.0 cm / 1.24 deg. ``color_baseline=False`` writes the depth
-pose with the parallax-free model.
+Default (``color_baseline=True``, ``color_rotation=True``): the scene's colour camera pose is
+the depth pose carried by the measured rigid transform (``x_colour = R x_depth + t``) with the
+measured intrinsics. ``color_rotation=False``: the translation-only model (R = I, tz = 0), as
+imports before it. Measured on the development split (fast preset, same code otherwise): the
+parallax-free fit (f = 530.8, cx = 311.5, cy = 238.6, depth pose) gives median 4.9 cm /
+1.53 deg, with a -2.7 cm forward bias that its 1 % larger focal length explains; the baseline
+model gives 4.0 cm / 1.24 deg (the rigid model's figures: README). ``color_baseline=False``
+writes the depth pose with the parallax-free model.
 
 The train frames' depth is fused into one coloured cloud averaged per voxel
 (``core.io.importers.rgbd``); query frames only contribute their image and pose. Rotations
@@ -36,6 +38,7 @@ centre.
 
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import time
@@ -50,11 +53,13 @@ from core.geometry import Camera, Pose, project_to_so3
 from core.io.importers.registration import (
     DEFAULT_REGISTRATION,
     DEFAULT_REGISTRATION_NO_BASELINE,
+    DEFAULT_REGISTRATION_TRANSLATION,
     DEPTH_CX,
     DEPTH_CY,
     DEPTH_F,
     HEIGHT,
     WIDTH,
+    ColorRegistration,
     measure_color_registration,
 )
 from core.io.importers.rgbd import (
@@ -85,9 +90,10 @@ DEFAULT_SEQUENCE_SLICE = slice(0, None, 10)
 
 @dataclass(frozen=True)
 class ImportReport:
-    """``color_intrinsics`` (fx, fy, cx, cy) px; ``color_offset`` (tx, ty, tz) m = colour
-    minus depth camera translation t; ``seconds`` wall time; ``layout`` flat or sequences,
-    with the sequences the train and query images came from."""
+    """``color_intrinsics`` (fx, fy, cx, cy) px; ``color_offset`` (tx, ty, tz) m and
+    ``color_rotation_deg`` (rotation vector, degrees): the colour camera's registration
+    ``x_colour = R x_depth + t`` (core.io.importers.registration); ``seconds`` wall time;
+    ``layout`` flat or sequences, with the sequences the train and query images came from."""
 
     n_train: int
     n_query: int
@@ -99,6 +105,14 @@ class ImportReport:
     layout: str = "flat"
     train_sequences: tuple[str, ...] = ()
     query_sequences: tuple[str, ...] = ()
+    color_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def registration(self) -> ColorRegistration:
+        """The colour registration the import wrote the colour poses with."""
+        fx, fy, cx, cy = self.color_intrinsics
+        rx, ry, rz = (math.radians(a) for a in self.color_rotation_deg)
+        return ColorRegistration(fx, fy, cx, cy, *self.color_offset, (rx, ry, rz))
 
 
 @dataclass(frozen=True)
@@ -288,7 +302,7 @@ def import_7scenes(src: Path, dst: Path, train: slice | None = None,
                    query: slice | None = None, voxel_size: float = 0.01,
                    fuse_every: int = 1, measure_registration: bool = True,
                    progress: Progress | None = None, min_views: int = 2,
-                   color_baseline: bool = True) -> ImportReport:
+                   color_baseline: bool = True, color_rotation: bool = True) -> ImportReport:
     """Import the frames of ``src`` (either layout, see the module docstring) into scene
     directory ``dst``; returns an ImportReport.
 
@@ -318,7 +332,8 @@ def import_7scenes(src: Path, dst: Path, train: slice | None = None,
         raise InvalidInputError("destination must differ from the source directory")
     check_voxel_size(voxel_size)
 
-    reg = DEFAULT_REGISTRATION if color_baseline else DEFAULT_REGISTRATION_NO_BASELINE
+    reg = (DEFAULT_REGISTRATION_NO_BASELINE if not color_baseline else
+           DEFAULT_REGISTRATION if color_rotation else DEFAULT_REGISTRATION_TRANSLATION)
     measured = False
     if measure_registration:
         report("registration", 0.0)
@@ -326,7 +341,8 @@ def import_7scenes(src: Path, dst: Path, train: slice | None = None,
         pick = np.linspace(0, n - 1, min(16, n)).round().astype(int)
         try:
             reg, _ = measure_color_registration((_read(train_frames[i]) for i in pick),
-                                                baseline=color_baseline)
+                                                baseline=color_baseline,
+                                                rigid=color_rotation)
             measured = True
         except InvalidInputError:
             pass  # featureless frames: keep the default registration
@@ -351,7 +367,9 @@ def import_7scenes(src: Path, dst: Path, train: slice | None = None,
             report("writing", 0.9 * k / len(ids))
     write_scene(dst, cloud, records)
     report("writing", 1.0)
+    rx, ry, rz = (math.degrees(float(r)) for r in reg.rotation)
     return ImportReport(len(train_frames), len(query_frames), len(cloud),
                         (reg.fx, reg.fy, reg.cx, reg.cy), time.perf_counter() - t0,
-                        (float(reg.tx), float(reg.ty), 0.0), measured, layout,
-                        tuple(train_seqs), tuple(query_seqs))
+                        (float(reg.tx), float(reg.ty), float(reg.tz)), measured, layout,
+                        tuple(train_seqs), tuple(query_seqs),
+                        (rx, ry, rz))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from core.errors import InvalidInputError, SceneFormatError
-from core.geometry import Pose, project
+from core.geometry import project
 from core.io.importers.sevenscenes import (
     ImportReport,
     VoxelAccumulator,
@@ -122,8 +122,9 @@ def test_small_import_reads_back(small_scene: tuple[Path, ImportReport]) -> None
     # the depth camera centre of frame 0 (pose.txt) is kept despite orthonormalisation
     T = np.loadtxt(DATA / "frame-000000.pose.txt")
     im0 = scene.split("train")[0]
-    depth_pose = Pose(im0.cam_from_world.R, im0.cam_from_world.t - [*rep.color_offset])
+    depth_pose = rep.registration.depth_pose(im0.cam_from_world)
     np.testing.assert_allclose(depth_pose.center, T[:3, 3], atol=1e-9)
+    assert abs(rep.color_rotation_deg[2]) > 0.0  # the rigid model (roll) was fitted
 
 
 def _visible_colour_corr(scene_dir: Path, shift_px: float) -> float:

@@ -90,6 +90,7 @@ def test_poses_and_cloud_match_the_flat_import(
     flat_rep, rep = imported
     assert rep.color_intrinsics == flat_rep.color_intrinsics
     assert rep.color_offset == flat_rep.color_offset
+    assert rep.color_rotation_deg == flat_rep.color_rotation_deg
     flat = {im.file: im for im in read_scene(root / "scene_flat").images}
     doc = json.loads((root / "scene_seq" / "cameras.json").read_text())
     scene = read_scene(root / "scene_seq")
@@ -99,9 +100,8 @@ def test_poses_and_cloud_match_the_flat_import(
         assert twin.split == im.split
         np.testing.assert_allclose(im.cam_from_world.R, twin.cam_from_world.R, atol=1e-15)
         np.testing.assert_allclose(im.cam_from_world.t, twin.cam_from_world.t, atol=1e-15)
-        depth_t = im.cam_from_world.t - np.array(rep.color_offset)
-        np.testing.assert_allclose(Pose(im.cam_from_world.R, depth_t).center, truth[n].center,
-                                   atol=1e-9)
+        np.testing.assert_allclose(rep.registration.depth_pose(im.cam_from_world).center,
+                                   truth[n].center, atol=1e-9)
     a = read_scene(root / "scene_flat").load_cloud()
     b = scene.load_cloud()
     assert len(a) == len(b) == rep.n_points > 10000
