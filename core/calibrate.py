@@ -336,8 +336,11 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
               for j in range(0, len(todo), SAMPLES_PER_TASK)]
     say("calibration: localizing", 0.2)
     results = []
+    # in this process two tasks at once (localizing releases the GIL in SIFT, faiss, the
+    # tree kernels and PoseLib); the results and their order are the same either way
     for got in par.imap(_localize_task, chunks, {"fold": fold_arrays(fm),
-                                                 "overrides": overrides}):
+                                                 "overrides": overrides},
+                        threads=2 if par.in_process else 1):
         results.extend(got)
         say("calibration: localizing", 0.2 + 0.8 * len(results) / len(todo))
     qualities, good, pos_err, rot_err, kinds = [], [], [], [], []

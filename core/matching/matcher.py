@@ -273,8 +273,11 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
              *forest_specs(int(best_f["n_trees"]), best_f["max_splits"],
                            best_f["positive_weight"], seed)]
     full = len(fit) == len(X)  # every row, in order: no copy
+    # in this process the coarse tree (one core) fits beside the forest's slices (each on
+    # n_jobs threads), so no core idles while it runs; the trees are the same either way
     trees = par.map(_fit_task, final, {"X": X if full else X[fit], "y": y if full else y[fit],
-                                       "cfg": cfg, "n_jobs": n_jobs})
+                                       "cfg": cfg, "n_jobs": n_jobs},
+                    threads=2 if par.in_process else 1)
     report = {
         "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),
         "grid_rows": len(g), "coarse_grid": results_c, "fine_grid": results_f,
