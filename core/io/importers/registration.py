@@ -149,12 +149,13 @@ def _edge_cost(reg: ColorRegistration, data: list[tuple[np.ndarray, np.ndarray]]
 
 
 def _nelder_mead(cost: Callable[[np.ndarray], float], start: np.ndarray, steps: np.ndarray
-                 ) -> np.ndarray:
+                 ) -> tuple[np.ndarray, float]:
+    """(minimiser, its cost) from ``start`` with an initial simplex of ``steps``."""
     simplex = np.vstack([start, start + np.diag(steps)])
     res = minimize(cost, start, method="Nelder-Mead",
                    options={"initial_simplex": simplex, "xatol": 0.02, "fatol": 1e-5,
                             "maxiter": 4000})
-    return np.asarray(res.x)
+    return np.asarray(res.x), float(res.fun)
 
 
 def measure_color_registration(frames: Iterable[tuple[np.ndarray, np.ndarray]],
@@ -186,13 +187,10 @@ def measure_color_registration(frames: Iterable[tuple[np.ndarray, np.ndarray]],
 
     # q: f, cx, cy px; tx, ty, tz cm; rotation vector in 0.1 deg (steps of similar effect)
     def unpack(q: np.ndarray) -> ColorRegistration:
-        q = np.r_[q, np.zeros(9 - len(q))]
-        if not baseline:
-            q[3:] = 0.0
-        rot = tuple(float(r) for r in np.radians(q[6:9] / 10.0))
-        return ColorRegistration(float(q[0]), float(q[0]), float(q[1]), float(q[2]),
-                                 q[3] / 100.0, q[4] / 100.0, q[5] / 100.0,
-                                 (rot[0], rot[1], rot[2]))
+        p = np.r_[q, np.zeros(9 - len(q))]  # the parameters a shorter fit leaves at 0
+        f, cx, cy, tx, ty, tz = p[:6].tolist()
+        rx, ry, rz = np.radians(p[6:] / 10.0).tolist()
+        return ColorRegistration(f, f, cx, cy, tx / 100.0, ty / 100.0, tz / 100.0, (rx, ry, rz))
 
     def cost(q: np.ndarray) -> float:
         # plausible bounds: f 490-560 px, centre within 30 px, translation within 6 cm,
@@ -203,9 +201,9 @@ def measure_color_registration(frames: Iterable[tuple[np.ndarray, np.ndarray]],
         return _edge_cost(unpack(q), data)
 
     n = 5 if baseline else 3
-    q = _nelder_mead(cost, np.array([f0, cx0, cy0, 0.0, 0.0][:n]),
-                     np.array([5.0, 3.0, 3.0, -2.0, -2.0][:n]))
+    q, c = _nelder_mead(cost, np.array([f0, cx0, cy0, 0.0, 0.0][:n]),
+                        np.array([5.0, 3.0, 3.0, -2.0, -2.0][:n]))
     if baseline and rigid:
-        q = _nelder_mead(cost, np.r_[q, np.zeros(4)],
-                         np.array([2.0, 1.5, 1.5, 0.5, 0.5, 1.0, 2.0, 2.0, 2.0]))
-    return unpack(q), cost(q)
+        q, c = _nelder_mead(cost, np.r_[q, np.zeros(4)],
+                            np.array([2.0, 1.5, 1.5, 0.5, 0.5, 1.0, 2.0, 2.0, 2.0]))
+    return unpack(q), c
