@@ -52,8 +52,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # successive halving over the same grid (core.matching.search): on the 7-Scenes dev,
         # mirrored and validation scenes it picks the grid's points (matcher.npz bitwise the
         # same) with the search 3.8x shorter (47-52 s vs 180-348 s, measured)
+        # the coarse tree binned (core.matching.binned): on the 7-Scenes every-5th scene's
+        # rows 5.7 s instead of 25 s per fit, validation F2 0.561 vs 0.559 (measured)
         "matcher": {
             "search": "halving",
+            "coarse": {"builder": "binned"},
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
         },
         # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
@@ -87,7 +90,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 # hyper-parameters fixed to the values its grid search picks on 7-Scenes, so that the first
 # start builds in a few minutes instead of running the whole grid.
 PRESETS["demo"] = PRESETS["fast"] | {"matcher": {
-    "coarse": {"max_splits": [1023], "positive_weight": [16.0]},
+    "coarse": {"max_splits": [1023], "positive_weight": [16.0], "builder": "binned"},
     "fine": {"n_trees": [30], "max_splits": [8191], "positive_weight": [2.0]}}}
 
 

@@ -38,6 +38,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "coarse": {
         "max_splits": [255, 1023, 4095],      # grid: max splits (leaves - 1)
         "positive_weight": [1.0, 4.0, 16.0],  # grid: cost of missing a positive
+        # "exact": scikit-learn's tree (the paper's); "binned": the same best-first Gini tree
+        # over <= 255 quantile thresholds per feature (core.matching.binned), 4-5x faster
+        "builder": "exact",
     },
     "fine": {
         "n_trees": [50, 100],
@@ -160,6 +163,12 @@ def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None
 
     if spec[0] == "tree":
         _, splits, w, seed = spec
+        if cfg["coarse"].get("builder", "exact") == "binned":
+            from core.matching.binned import BinnedTreeClassifier
+
+            # one OpenMP thread in a worker (n_jobs 1), all cores in this process
+            return BinnedTreeClassifier(int(splits), float(w), seed,
+                                        n_threads=1 if n_jobs == 1 else None)
         return DecisionTreeClassifier(criterion="gini", max_leaf_nodes=int(splits) + 1,
                                       class_weight={0: 1.0, 1: float(w)}, random_state=seed)
     nt, splits, w, seed = spec[1:5]

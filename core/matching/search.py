@@ -10,6 +10,8 @@ validation part). Two savings:
    forest's first n trees are the forest of n trees with that seed. One fit per positive
    weight (a "family") at its largest max_splits and n_trees scores every grid point of that
    weight, exactly as fitting each point would (``check_prefix`` guards the numbering).
+   The binned coarse tree (core.matching.binned) is numbered depth first; it is cut by its
+   split order, replayed from the stored gains, with the same effect.
 2. Successive halving over the weights. With sizes free, a rung fits each remaining family
    once and scores it by its best point; rung r of R trains on the first
    n_max / eta^(R - 1 - r) rows of the grid's training part (nested, at least ``min_rows``)
@@ -43,6 +45,10 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     if cfg.get("search") not in SEARCHES:
         raise InvalidInputError(f"matcher.search must be one of {list(SEARCHES)}, "
                                 f"got {cfg.get('search')!r}")
+    builder = cfg.get("coarse", {}).get("builder", "exact")
+    if builder not in ("exact", "binned"):
+        raise InvalidInputError(f"matcher.coarse.builder must be 'exact' or 'binned', "
+                                f"got {builder!r}")
     h = cfg.get("halving", {})
     for key, lo in (("eta", 2), ("min_rows", 1)):
         v = h.get(key)
@@ -108,6 +114,9 @@ def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndar
 
     spec, points = item
     m = _estimator(spec, cfg, n_jobs).fit(X, y)
+    if spec[0] == "tree" and cfg["coarse"].get("builder", "exact") == "binned":
+        # numbered depth first, cut by the replayed split order (core.matching.binned)
+        return [_fbeta(y_va, m.pruned_proba(X_va, splits) > 0.5, 2.0) for _, splits in points]
     trees = [m] if spec[0] == "tree" else list(m.estimators_)
     for est in trees:
         check_prefix(est)
