@@ -9,7 +9,10 @@ Lengths are metres unless a docstring says grid units (one unit = one voxel edge
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
@@ -118,11 +121,27 @@ def smooth_points(pos: np.ndarray, counts: np.ndarray, sums: np.ndarray,
         shape = tuple(int(v) for v in base[src].max(axis=0) - origin + 2 + reach)
         fs, ws = taps(src, origin, shape)
         fd, wd = taps(dst, origin, shape)
-        grids = [np.bincount(fs.ravel(), (ws * vals[src, g, None]).ravel(), int(np.prod(shape)))
-                 .astype(np.float32).reshape(shape) for g in range(c + 1)]
-        for s, step in enumerate(steps):
-            for g in grids:  # in place (ndimage filters line by line through a buffer)
-                gaussian_filter(g, step, output=g, mode="constant", truncate=3.0)
-            got = [(g.ravel()[fd] * wd).sum(axis=1) for g in grids]
-            out[s, dst] = np.column_stack(got[1:]) / got[0][:, None]
+
+        # the grids are independent and ndimage releases the GIL: one thread per grid (the
+        # same arithmetic in the same order, so the same values whatever the thread count)
+        run = partial(_cascade, fs=fs, ws=ws, fd=fd, wd=wd, shape=shape, steps=steps)
+        with ThreadPoolExecutor(max(1, min(c + 1, os.cpu_count() or 1))) as pool:
+            got = list(pool.map(run, [vals[src, g] for g in range(c + 1)]))
+        for s in range(len(steps)):
+            out[s, dst] = np.column_stack([got[g][s] for g in range(1, c + 1)]) / got[0][s][:, None]
     return out
+
+
+def _cascade(values: np.ndarray, fs: np.ndarray, ws: np.ndarray, fd: np.ndarray,
+             wd: np.ndarray, shape: tuple[int, ...], steps: np.ndarray) -> list[np.ndarray]:
+    """One grid of ``smooth_points``: ``values`` (n,) of the block's points splatted at their
+    taps (fs, ws: (n, 8)), blurred through every step of the cascade (in place: ndimage
+    filters line by line through a buffer) and read back at the taps fd, wd (m, 8) after
+    each: a list of len(steps) arrays (m,)."""
+    grid = (np.bincount(fs.ravel(), (ws * values[:, None]).ravel(), int(np.prod(shape)))
+            .astype(np.float32).reshape(shape))
+    reads = []
+    for step in steps:
+        gaussian_filter(grid, step, output=grid, mode="constant", truncate=3.0)
+        reads.append((grid.ravel()[fd] * wd).sum(axis=1))
+    return reads
