@@ -60,10 +60,11 @@ def bin_edges(X: np.ndarray, rng: np.random.Generator, n_bins: int = N_BINS,
 
 def bin_codes(X: np.ndarray, edges: list[np.ndarray]) -> np.ndarray:
     """(M, F) uint8 codes: code = number of edges below x, so code <= k iff x <= edges[k]."""
-    Xf = np.asfortranarray(X)  # contiguous columns
     out = np.empty(X.shape, np.uint8, order="F")
-    for f, e in enumerate(edges):
-        out[:, f] = np.searchsorted(e, Xf[:, f], side="left")
+    for f0 in range(0, X.shape[1], 16):  # 16 columns at a time made contiguous
+        block = np.asfortranarray(X[:, f0:f0 + 16])
+        for j, e in enumerate(edges[f0:f0 + 16]):
+            out[:, f0 + j] = np.searchsorted(e, block[:, j], side="left")
     return out
 
 
