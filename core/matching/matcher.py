@@ -1,7 +1,9 @@
 """The Descriptor-Matcher (paper, Sec. 3.3): a binary classifier of concatenated
 (2D descriptor, 3D descriptor) rows. Coarse stage: one classification tree; fine stage: a
-random forest; both Gini. Hyper-parameters (class weight = classification cost, maximum
-splits = max leaf nodes - 1, number of trees) are chosen by grid search on an 8:2 split:
+random forest; both Gini (the coarse tree exact, as scikit-learn grows it, or with
+``coarse.builder: "binned"`` over quantile thresholds: core.matching.binned).
+Hyper-parameters (class weight = classification cost, maximum splits = max leaf nodes - 1,
+number of trees) are chosen by grid search on an 8:2 split:
 the coarse tree by F2 (it is a recall-oriented filter), the forest by F0.5 (tuned for
 precision, as the paper's fine matcher). The final fit uses all data. ``search: "halving"``
 searches the same grid on the same split with fewer fits (core.matching.search: one tree or
