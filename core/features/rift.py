@@ -3,7 +3,9 @@ RIFTEstimation) at 3D keypoints of a cloud with intensity and normals. Lengths i
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -19,7 +21,8 @@ def _intensity_gradient(tree: cKDTree, xyz: np.ndarray, inten: np.ndarray,
     over <= 30 nearest points within radius, projected to the tangent plane. (len(idx), 3),
     intensity per metre."""
     out = np.zeros((len(idx), 3))
-    for i in range(0, len(idx), CHUNK):
+
+    def chunk(i: int) -> None:
         ii = idx[i:i + CHUNK]
         nb, valid = knn(tree, xyz[ii], K_FIT, radius)
         w = valid.astype(np.float64)
@@ -35,6 +38,10 @@ def _intensity_gradient(tree: cKDTree, xyz: np.ndarray, inten: np.ndarray,
         g = np.linalg.solve(A, np.einsum("qki,qk->qi", d, df)[..., None])[..., 0]
         g -= np.einsum("qi,qi->q", g, n)[:, None] * n
         out[i:i + CHUNK] = np.where(cnt >= 3, g, 0.0)
+
+    # chunks are independent (each writes its own rows) and numpy's kernels release the GIL
+    with ThreadPoolExecutor(max(1, min(2, os.cpu_count() or 1))) as pool:
+        list(pool.map(chunk, range(0, len(idx), CHUNK)))
     return out
 
 
