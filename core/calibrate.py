@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from functools import lru_cache
 from typing import Any
@@ -256,21 +255,6 @@ def foreign_images(n: int, cam: Camera) -> Iterator[tuple[np.ndarray, Camera]]:
     (rendered once per process and camera: they are the same for every map)."""
     for img in _foreign(n, cam):
         yield img, cam
-
-
-def prefetch_foreign(cfg: Mapping[str, Any], cam: Camera) -> Future[Any] | None:
-    """Start rendering the ``foreign_images`` for ``cam`` on a background thread (they depend on
-    nothing else; rendered once per process): a map build starts this before its 3D features,
-    which leave part of the cores idle, and waits on it (``Future.exception()``) before its
-    calibration. None when the config does not calibrate or renders none."""
-    n = int(cfg["calibrate"]["foreign_images"])
-    if not cfg["calibrate"]["enabled"] or n <= 0:
-        return None
-    pool = ThreadPoolExecutor(1, thread_name_prefix="scanloc-foreign")
-    try:
-        return pool.submit(_foreign, n, cam)
-    finally:
-        pool.shutdown(wait=False)  # the thread ends with its one task
 
 
 @lru_cache(maxsize=2)

@@ -20,7 +20,6 @@ import hashlib
 import json
 import time
 from collections.abc import Callable, Iterator, Mapping
-from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from core.calibrate import calibrate, prefetch_foreign
+from core.calibrate import calibrate
 from core.confidence import Calibration
 from core.errors import ImageDecodeError, InvalidInputError, SceneFormatError
 from core.features.features2d import extract_2d
@@ -93,12 +92,11 @@ def _store(path: Path, key: str, arrays: Mapping[str, np.ndarray]) -> None:
 
 def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: np.ndarray,
                  desc3d: np.ndarray, matcher: DescriptorMatcher,
-                 views: list[tuple[np.ndarray, np.ndarray]], view_poses: list[Pose],
-                 foreign: Future[Any] | None = None) -> tuple[Calibration | None, str | None]:
+                 views: list[tuple[np.ndarray, np.ndarray]], view_poses: list[Pose]
+                 ) -> tuple[Calibration | None, str | None]:
     """The map's confidence model (core.calibrate), cached in the work dir; (None, why) when
     the scene cannot be calibrated (too few training images or results to fit); (None, None)
-    when the preset does not calibrate. ``foreign``: the prefetch of its foreign images
-    (core.calibrate.prefetch_foreign), waited on before calibrating."""
+    when the preset does not calibrate."""
     cfg, work, train, say = ctx.cfg, ctx.work, ctx.train, ctx.say
     if not cfg["calibrate"]["enabled"]:
         return None, None
@@ -109,8 +107,6 @@ def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: n
     if got is not None:
         doc = json.loads(str(got["calibration"]))
         return (Calibration.from_dict(doc) if doc else None), str(got["note"]) or None
-    if foreign is not None:
-        foreign.exception()  # rendered (or failed: the calibration then renders and says why)
     try:
         cal, note = calibrate(cfg, train, ts, kp_xyz, desc3d, matcher, views, view_poses,
                               progress=lambda s, f: say(s, 0.96 + 0.02 * f), par=ctx.par), None
@@ -357,8 +353,6 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
     thin = (cfg["cloud"]["voxel_size"],) if cfg["cloud"]["voxel_size"] is not None else ()
     ctx = BuildContext(cfg, work, train, (str(scene.cloud_path.resolve()), st.st_size,
                                           st.st_mtime_ns, *shifted, *thin), say, par)
-    # rendered on a thread while the 3D features leave a core partly idle
-    foreign = prefetch_foreign(cfg, train[0].camera) if train else None
     with clock("features3d"):
         say("loading cloud", 0.0)
         cloud = scene.load_cloud(voxel_size=cfg["cloud"]["voxel_size"],
@@ -375,7 +369,7 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
         cand = candidates_stage(ctx, ts)
     with clock("calibrate"):
         calibration, cal_note = _calibration(ctx, km, ts, kp_xyz, desc3d, matcher, out.views,
-                                             out.view_poses, foreign)
+                                             out.view_poses)
     with clock("preview"):
         preview = preview_stage(ctx, cloud)
     say("writing map", 0.98)

@@ -13,10 +13,8 @@ from core.calibrate import (
     DEFAULT_CONFIG,
     check_config,
     degrade,
-    foreign_images,
     holdout_indices,
     occlude,
-    prefetch_foreign,
     samples,
 )
 from core.errors import InvalidInputError
@@ -111,18 +109,3 @@ def test_unusable_options_are_refused(bad: dict[str, object]):
     with pytest.raises(InvalidInputError):
         check_config(DEFAULT_CONFIG | bad)
     check_config(DEFAULT_CONFIG)
-
-
-def test_prefetched_foreign_images_are_the_calibrations() -> None:
-    cam = Camera(60.0, 60.0, 40.0, 30.0, 80, 60)
-    cfg = {"calibrate": DEFAULT_CONFIG | {"enabled": True, "foreign_images": 3}}
-    fut = prefetch_foreign(cfg, cam)
-    assert fut is not None
-    got = fut.result(timeout=120)
-    assert len(got) == 3
-    again = [img for img, c in foreign_images(3, cam)]
-    assert all(c is cam for _, c in foreign_images(3, cam))
-    assert all(np.array_equal(a, b) for a, b in zip(got, again, strict=True))
-    assert got[0].shape == (60, 80, 3)
-    assert prefetch_foreign({"calibrate": cfg["calibrate"] | {"enabled": False}}, cam) is None
-    assert prefetch_foreign({"calibrate": cfg["calibrate"] | {"foreign_images": 0}}, cam) is None
