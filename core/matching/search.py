@@ -38,21 +38,24 @@ import numpy as np
 from core.errors import InvalidInputError
 
 SEARCHES = ("grid", "halving")
+BUILDERS = ("exact", "binned")  # matcher.coarse.builder (core.matching.binned)
 
 
 def check_config(cfg: Mapping[str, Any]) -> None:
-    """Raise InvalidInputError unless ``matcher.search`` and ``matcher.halving`` are usable."""
+    """Raise InvalidInputError unless ``matcher.search``, ``matcher.halving`` and
+    ``matcher.coarse.builder`` are usable."""
     if cfg.get("search") not in SEARCHES:
         raise InvalidInputError(f"matcher.search must be one of {list(SEARCHES)}, "
                                 f"got {cfg.get('search')!r}")
     builder = cfg.get("coarse", {}).get("builder", "exact")
-    if builder not in ("exact", "binned"):
-        raise InvalidInputError(f"matcher.coarse.builder must be 'exact' or 'binned', "
+    if builder not in BUILDERS:
+        raise InvalidInputError(f"matcher.coarse.builder must be one of {list(BUILDERS)}, "
                                 f"got {builder!r}")
     h = cfg.get("halving", {})
     for key, lo in (("eta", 2), ("min_rows", 1)):
         v = h.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        integral = isinstance(v, int) or (isinstance(v, float) and v.is_integer())  # JSON 2.0
+        if isinstance(v, bool) or not integral or v < lo:
             raise InvalidInputError(f"matcher.halving.{key} must be an integer >= {lo}, "
                                     f"got {v!r}")
 

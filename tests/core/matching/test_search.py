@@ -128,13 +128,20 @@ def test_rung_schedule() -> None:
 
 
 @pytest.mark.parametrize("bad", [{"search": "random"}, {"halving": {"eta": 1}},
-                                 {"halving": {"min_rows": 0}}, {"halving": {"eta": 2.5}}])
+                                 {"halving": {"min_rows": 0}}, {"halving": {"eta": 2.5}},
+                                 {"coarse": {"builder": None}}])
 def test_bad_search_options_are_refused(bad: dict[str, Any]) -> None:
     with pytest.raises(InvalidInputError, match="matcher"):
         build_config("fast", {"matcher": bad})
     X, y = problem(4, n=600)
     with pytest.raises(InvalidInputError, match="matcher"):
         train_matcher(X, y, 12, GRID | bad)
+
+
+def test_integral_json_numbers_are_integers() -> None:
+    # JSON has one number type: 3.0 is an integer to a JSON Schema validator, and to us
+    cfg = build_config("fast", {"matcher": {"halving": {"eta": 3.0, "min_rows": 130.0}}})
+    assert cfg["matcher"]["halving"]["min_rows"] == 130
 
 
 def test_halving_on_worker_processes_is_the_same(both: dict[str, Any]) -> None:
