@@ -1,8 +1,12 @@
 """Benchmark: the Descriptor-Matcher's hyper-parameter searches on a scene's cached training set.
 
     .venv/bin/python bench/bench_search.py --scene SCENE --work-dir WORK \
-        [--preset fast] [--searches grid,halving] [--config '{"matcher": {...}}'] \
+        [--preset fast] [--searches grid,halving,halving:exact] [--config '{"matcher": {...}}'] \
         [--rows-cache /tmp/rows.npz] --out bench/results/search.json
+
+A search is ``grid`` or ``halving``, optionally with the coarse tree's builder after a colon
+(``halving:exact``, ``halving:binned``; default: the preset's), so that builders compare in
+one run.
 
 The training pairs come from the build's work directory (core.mapbuild's cached 3D features
 and per-image pairs; only the negatives are drawn again, as a build does), so the scene must
@@ -28,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from core.config import merge_config
+from core.errors import InvalidInputError
 from core.io.scenes import read_scene
 from core.mapbuild import BuildContext, features3d_stage, trainingset_stage
 from core.matching.matcher import (
@@ -116,21 +121,29 @@ def main() -> int:
         "scene": a.scene, "preset": a.preset, "config": json.loads(a.config),
         "n_rows": len(y), "load_seconds": load_s, "searches": {}}
     for s in a.searches.split(","):
-        mcfg = merge_config(DEFAULT_CONFIG, cfg["matcher"] | {"search": s}, "matcher")
+        search, _, builder = s.partition(":")
+        mcfg = merge_config(DEFAULT_CONFIG, cfg["matcher"] | {"search": search}, "matcher")
+        if builder:
+            mcfg["coarse"] = mcfg["coarse"] | {"builder": builder}
         t = time.perf_counter()
-        m = train_matcher(X, y, dim2d, mcfg)
+        try:
+            m = train_matcher(X, y, dim2d, mcfg)
+        except InvalidInputError as e:
+            sys.exit(f"--searches {s}: {e.message}")
         wall = time.perf_counter() - t
         hold = holdout(y, mcfg)
         rep = m.report
         res = {"seconds": wall, "search_seconds": rep["search_seconds"],
+               "builder": mcfg["coarse"].get("builder", "exact"),
                "final_fit_seconds": rep["train_seconds"] - rep["search_seconds"],
                "coarse": rep["coarse"], "fine": rep["fine"],
                "coarse_grid": rep["coarse_grid"], "fine_grid": rep["fine_grid"],
                "holdout": scores(m, X[hold], y[hold])}
         out["searches"][s] = res
         c, f, f05 = rep["coarse"], rep["fine"], res["holdout"].get("fine_f05", float("nan"))
-        print(f"{s:8s} {wall:7.1f} s (search {rep['search_seconds']:.1f} s)  coarse "
-              f"{c['max_splits']}/{c['positive_weight']}  fine {f['n_trees']}/"
+        print(f"{s:15s} {wall:7.1f} s (search {rep['search_seconds']:.1f} s)  coarse "
+              f"{c['max_splits']}/{c['positive_weight']} val F2 {c.get('f2', float('nan')):.4f}"
+              f"  fine {f['n_trees']}/"
               f"{f['max_splits']}/{f['positive_weight']}  holdout F0.5 {f05:.4f}", flush=True)
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(out, indent=1, default=float) + "\n")
