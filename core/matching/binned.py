@@ -5,12 +5,14 @@ The exact tree (DecisionTreeClassifier) sorts every feature's values at every no
 7-Scenes every-5th scene's 160k rows x 160 features, 1,023 splits take 26 s on one core. This
 tree grows the same way (best first, ``max_splits`` splits, class-weighted Gini gain) but
 chooses each split among at most 255 thresholds per feature: the training rows' quantiles.
-It is grown by scikit-learn's histogram gradient boosting with one iteration: at the first
-iteration every row's hessian is the same up to its weight, so the gain
+It is grown by the tree grower of scikit-learn's histogram gradient boosting at the first
+iteration of the log-loss: there every row's hessian is the same up to its weight, so the gain
 G_L^2 / H_L + G_R^2 / H_R of a split is the weighted variance reduction of the label, i.e.
-the weighted Gini gain. The features are binned here (unweighted quantiles of a row subsample):
-scikit-learn's own binner takes weighted percentiles in a Python loop when weights are given
-(~0.5 s per feature on 200k rows). The fitted tree is stored like an exact one (thresholds in
+the weighted Gini gain. The features are binned here (unweighted quantiles of a row subsample)
+and handed to the grower as codes: the estimator around it would copy the rows to float64
+twice and take weighted percentiles in a Python loop (~0.5 s per feature on 200k rows). The
+grower is private API of scikit-learn, guarded (a RuntimeError names the exact builder). The
+fitted tree is stored like an exact one (thresholds in
 feature units, leaves holding the class-weighted positive fraction of their training rows), so
 maps, the product traversal and the compiled evaluator do not know the difference.
 
@@ -84,41 +86,25 @@ class BinnedTreeClassifier:
 
     def fit(self, X: np.ndarray, y: np.ndarray) -> BinnedTreeClassifier:
         """X: (M, F) float32 rows; y: (M,) labels in {0, 1}."""
-        from sklearn.ensemble import HistGradientBoostingClassifier
-        from threadpoolctl import threadpool_limits
-
         X = np.asarray(X, np.float32)
         y = np.asarray(y).astype(np.int8)
         edges = bin_edges(X, np.random.default_rng(self.seed))
-        codes = bin_codes(X, edges)
-        hgb = HistGradientBoostingClassifier(
-            max_iter=1, learning_rate=1.0, max_leaf_nodes=self.max_splits + 1, max_depth=None,
-            min_samples_leaf=1, l2_regularization=0.0, max_bins=N_BINS, early_stopping=False,
-            class_weight={0: 1.0, 1: self.positive_weight}, random_state=self.seed)
-        with threadpool_limits(limits=self.n_threads, user_api="openmp"):
-            hgb.fit(codes, y)
-        nodes = _predictor_nodes(hgb)
-        inner = ~nodes["is_leaf"].astype(bool)
-        feat = np.where(inner, nodes["feature_idx"].astype(np.int64), 0)
-        left = np.where(inner, nodes["left"].astype(np.int64), -1)
-        right = np.where(inner, nodes["right"].astype(np.int64), -1)
-        # code <= t  iff  code <= floor(t)  iff  x <= edges[floor(t)]
-        thr = np.full(len(nodes), -2.0)
-        for i in np.flatnonzero(inner):
-            e = edges[feat[i]]
-            k = int(np.floor(nodes["num_threshold"][i]))
-            thr[i] = float(e[k]) if k < len(e) else np.inf
-        gain = np.where(inner, nodes["gain"].astype(np.float64), -np.inf)
-        tree = NodeArrays(left, right, feat, thr, np.zeros((len(nodes), 1, 2)),
-                          int(nodes["depth"].max()), gain)
-        leaf = _apply(tree, X)
         w = np.where(y == 1, self.positive_weight, 1.0)
-        value = np.zeros((len(nodes), 1, 2))
-        value[:, 0, 0] = np.bincount(leaf, w * (y == 0), minlength=len(nodes))
-        value[:, 0, 1] = np.bincount(leaf, w * (y == 1), minlength=len(nodes))
+        left, right, feat, code, gain, depth = _grow(bin_codes(X, edges), y, w, edges,
+                                                     self.max_splits + 1, self.n_threads)
+        inner = left >= 0
+        # code <= k  iff  x <= edges[k]
+        thr = np.full(len(left), -2.0)
+        thr[inner] = [float(edges[f][k]) if k < len(edges[f]) else np.inf
+                      for f, k in zip(feat[inner], code[inner], strict=True)]
+        tree = NodeArrays(left, right, feat, thr, np.zeros((len(left), 1, 2)), depth, gain)
+        leaf = _apply(tree, X)
+        value = np.zeros((len(left), 1, 2))
+        value[:, 0, 0] = np.bincount(leaf, w * (y == 0), minlength=len(left))
+        value[:, 0, 1] = np.bincount(leaf, w * (y == 1), minlength=len(left))
         for i in np.flatnonzero(inner)[::-1]:  # children come after their parent
             value[i] = value[left[i]] + value[right[i]]
-        self.tree_ = NodeArrays(left, right, feat, thr, value, tree.max_depth, gain)
+        self.tree_ = NodeArrays(left, right, feat, thr, value, depth, gain)
         return self
 
     def split_order(self) -> np.ndarray:
@@ -165,18 +151,53 @@ class BinnedTreeClassifier:
         return (self.predict_proba(X)[:, 1] > 0.5).astype(np.int64)
 
 
-def _predictor_nodes(hgb: Any) -> np.ndarray:
-    """The one tree of a fitted one-iteration HistGradientBoostingClassifier (its node
-    records); raises RuntimeError when scikit-learn no longer stores it so."""
+def _grow(codes: np.ndarray, y: np.ndarray, w: np.ndarray, edges: list[np.ndarray],
+          max_leaf_nodes: int, n_threads: int | None
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Grow the tree on codes (M, F) uint8 (Fortran order) with scikit-learn's histogram
+    tree grower at the first iteration of the log-loss from the weighted prior p0 (gradient
+    w (p0 - y), hessian w p0 (1 - p0): gains are weighted Gini gains). Returns, per node in
+    preorder (children after their parent): left, right (-1 at leaves), feature, the last
+    code that goes left, the split's gain (-inf at leaves), and the tree's depth. Raises
+    RuntimeError when scikit-learn's grower is no longer as expected."""
     try:
-        nodes = hgb._predictors[0][0].nodes
-        for field in ("feature_idx", "num_threshold", "left", "right", "is_leaf", "depth",
-                      "gain"):
-            _ = nodes[field]
-    except (AttributeError, IndexError, KeyError, ValueError) as e:
-        raise RuntimeError("scikit-learn's histogram gradient boosting no longer stores its "
-                           "trees as expected: use matcher.coarse.builder 'exact'") from e
-    return nodes
+        from sklearn.ensemble._hist_gradient_boosting.grower import TreeGrower
+    except ImportError as e:  # a private module: guard its use
+        raise RuntimeError(_MOVED) from e
+    p0 = float(np.sum(w * y) / np.sum(w))
+    grower = TreeGrower(
+        np.asfortranarray(codes), (w * (p0 - y)).astype(np.float32),
+        (w * p0 * (1.0 - p0)).astype(np.float32), max_leaf_nodes=max_leaf_nodes,
+        min_samples_leaf=1, l2_regularization=0.0, n_bins=N_BINS + 1,
+        n_bins_non_missing=np.array([len(e) + 1 for e in edges], np.uint32),
+        has_missing_values=False, n_threads=n_threads)
+    grower.grow()
+    rows: list[list[Any]] = []
+    stack: list[tuple[Any, int, int, int]] = [(grower.root, -1, 0, 0)]  # node, parent, side
+    while stack:
+        node, parent, side, depth = stack.pop()
+        i = len(rows)
+        if parent >= 0:
+            rows[parent][side] = i
+        if node.is_leaf:
+            rows.append([-1, -1, 0, 0, -np.inf, depth])
+            continue
+        try:
+            info = node.split_info
+            rows.append([-1, -1, int(info.feature_idx), int(info.bin_idx), float(info.gain),
+                         depth])
+            kids = (node.left_child, node.right_child)
+        except AttributeError as e:
+            raise RuntimeError(_MOVED) from e
+        stack.append((kids[1], i, 1, depth + 1))  # the left child is visited first
+        stack.append((kids[0], i, 0, depth + 1))
+    a = np.array([r[:4] for r in rows], np.int64)
+    gain = np.array([r[4] for r in rows], np.float64)
+    return a[:, 0], a[:, 1], a[:, 2], a[:, 3], gain, int(max(r[5] for r in rows))
+
+
+_MOVED = ("scikit-learn's histogram tree grower is no longer as expected: use "
+          "matcher.coarse.builder 'exact'")
 
 
 def _apply(tree: NodeArrays, X: np.ndarray) -> np.ndarray:
