@@ -22,10 +22,12 @@ are summed per feature, so the thread count does not change them).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from core.matching.trees import descend
 
 N_BINS = 255          # thresholds per feature at most (codes 0..254, one bin is sklearn's NaN)
 BIN_ROWS = 100_000    # rows the quantiles are taken from (subsampled, seeded)
@@ -97,8 +99,7 @@ class BinnedTreeClassifier:
         thr = np.full(len(left), -2.0)
         thr[inner] = [float(edges[f][k]) if k < len(edges[f]) else np.inf
                       for f, k in zip(feat[inner], code[inner], strict=True)]
-        tree = NodeArrays(left, right, feat, thr, np.zeros((len(left), 1, 2)), depth, gain)
-        leaf = _apply(tree, X)
+        leaf = descend(left, right, feat, thr, inner, X)
         value = np.zeros((len(left), 1, 2))
         value[:, 0, 0] = np.bincount(leaf, w * (y == 0), minlength=len(left))
         value[:, 0, 1] = np.bincount(leaf, w * (y == 1), minlength=len(left))
@@ -131,8 +132,9 @@ class BinnedTreeClassifier:
         rank = np.full(t.node_count, np.iinfo(np.int64).max)
         order = self.split_order()
         rank[order] = np.arange(len(order))
-        cut = replace(t, children_left=np.where(rank < max_splits, t.children_left, -1))
-        v = t.value[_apply(cut, np.asarray(X, np.float32)), 0, :]
+        inner = (t.children_left >= 0) & (rank < max_splits)
+        v = t.value[descend(t.children_left, t.children_right, t.feature, t.threshold, inner,
+                            np.asarray(X, np.float32)), 0, :]
         return v[:, 1] / np.maximum(v.sum(axis=1), 1e-300)
 
     def _fitted(self) -> NodeArrays:
@@ -143,7 +145,8 @@ class BinnedTreeClassifier:
     def predict_proba(self, X: np.ndarray) -> np.ndarray:
         """(M, 2) class probabilities of rows X (M, F)."""
         t = self._fitted()
-        v = t.value[_apply(t, np.asarray(X, np.float32)), 0, :]
+        v = t.value[descend(t.children_left, t.children_right, t.feature, t.threshold,
+                            t.children_left >= 0, np.asarray(X, np.float32)), 0, :]
         return v / np.maximum(v.sum(axis=1, keepdims=True), 1e-300)
 
     def predict(self, X: np.ndarray) -> np.ndarray:
@@ -198,17 +201,3 @@ def _grow(codes: np.ndarray, y: np.ndarray, w: np.ndarray, edges: list[np.ndarra
 
 _MOVED = ("scikit-learn's histogram tree grower is no longer as expected: use "
           "matcher.coarse.builder 'exact'")
-
-
-def _apply(tree: NodeArrays, X: np.ndarray) -> np.ndarray:
-    """(M,) leaf node of each row of X (M, F) float32."""
-    node = np.zeros(len(X), np.int64)
-    rows = np.arange(len(X))
-    left, right, feat, thr = tree.children_left, tree.children_right, tree.feature, tree.threshold
-    while rows.size:
-        nd = node[rows]
-        inner = left[nd] >= 0
-        rows, nd = rows[inner], nd[inner]
-        go_left = X[rows, feat[nd]] <= thr[nd]
-        node[rows] = np.where(go_left, left[nd], right[nd])
-    return node

@@ -89,22 +89,16 @@ def pruned_proba(est: Any, X: np.ndarray, max_splits: int) -> np.ndarray:
     """Positive-class probability (M,) of rows X (M, F) float32 in ``est``'s tree cut to its
     first ``max_splits`` splits: what a tree fitted with max_leaf_nodes = max_splits + 1
     (same seed, same rows) predicts."""
+    from core.matching.trees import descend
+
     t = est.tree_
-    n_keep = 2 * int(max_splits) + 1
-    left, right, feat, thr = t.children_left, t.children_right, t.feature, t.threshold
+    left = t.children_left
     v = t.value[:, 0, :].astype(np.float64)
     classes = list(est.classes_)
     pos = v[:, classes.index(1)] if 1 in classes else np.zeros(len(v))
     pos = pos / np.maximum(v.sum(axis=1), 1e-300)
-    node = np.zeros(len(X), np.int64)
-    rows = np.arange(len(X))
-    while rows.size:
-        nd = node[rows]
-        inner = (left[nd] >= 0) & (left[nd] < n_keep)
-        rows, nd = rows[inner], nd[inner]
-        go_left = X[rows, feat[nd]] <= thr[nd]
-        node[rows] = np.where(go_left, left[nd], right[nd])
-    return pos[node]
+    inner = (left >= 0) & (left < 2 * int(max_splits) + 1)
+    return pos[descend(left, t.children_right, t.feature, t.threshold, inner, X)]
 
 
 def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndarray,
@@ -116,8 +110,10 @@ def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndar
     from core.matching.matcher import _estimator, _fbeta
 
     spec, points = item
+    from core.matching.binned import BinnedTreeClassifier
+
     m = _estimator(spec, cfg, n_jobs).fit(X, y)
-    if spec[0] == "tree" and cfg["coarse"].get("builder", "exact") == "binned":
+    if isinstance(m, BinnedTreeClassifier):
         # numbered depth first, cut by the replayed split order (core.matching.binned)
         return [_fbeta(y_va, m.pruned_proba(X_va, splits) > 0.5, 2.0) for _, splits in points]
     trees = [m] if spec[0] == "tree" else list(m.estimators_)

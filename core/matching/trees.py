@@ -172,3 +172,19 @@ class TreeEnsemble:
             e = np.zeros(0, np.int64)
             return e, e
         return np.concatenate(out_a), np.concatenate(out_b)
+
+
+def descend(left: np.ndarray, right: np.ndarray, feature: np.ndarray, threshold: np.ndarray,
+            inner: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """(M,) node where each row of X (M, F) stops in a tree given as node arrays (n,): from
+    node 0, ``x[feature] <= threshold`` goes to ``left``, else ``right``, while the node is
+    ``inner`` (a bool mask: a tree cut to fewer splits marks its cut nodes not inner)."""
+    node = np.zeros(len(X), np.int64)
+    rows = np.arange(len(X))
+    while rows.size:
+        nd = node[rows]
+        keep = inner[nd]
+        rows, nd = rows[keep], nd[keep]
+        go_left = X[rows, feature[nd]] <= threshold[nd]
+        node[rows] = np.where(go_left, left[nd], right[nd])
+    return node
