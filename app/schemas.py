@@ -26,7 +26,7 @@ def config_schema() -> dict[str, Any]:
     options, nested as there; an unknown key or a non-object where the defaults hold an object
     is refused (400), and so are localize.min_probability outside [0.5, 1), min_confidence
     outside [0, 1], a non-positive prior_max_distance_m, cloud.voxel_size or
-    cloud.max_points, and a matcher.search, matcher.halving or matcher.coarse.builder that
+    cloud.max_points, and a matcher.search, matcher.halving or matcher.coarse / fine.builder that
     core.matching.search.check_config refuses. Option values are otherwise not
     checked when the job is submitted (a job with unusable ones fails)."""
     from core.localize_config import MATCHER_CUT
@@ -55,8 +55,9 @@ def config_schema() -> dict[str, Any]:
         "halving": {"type": "object", "additionalProperties": False, "properties": {
             "eta": {"type": "integer", "minimum": 2},
             "min_rows": {"type": "integer", "minimum": 1}}}}
-    schema["properties"]["matcher"]["properties"]["coarse"]["properties"]["builder"] = {
-        "enum": list(BUILDERS)}
+    for stage in ("coarse", "fine"):
+        schema["properties"]["matcher"]["properties"][stage]["properties"]["builder"] = {
+            "enum": list(BUILDERS)}
     return schema
 
 

@@ -54,10 +54,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         # same) with the search 3.8x shorter (47-52 s vs 180-348 s, measured)
         # the coarse tree binned (core.matching.binned): on the 7-Scenes every-5th scene's
         # rows 5.7 s instead of 25 s per fit, validation F2 0.561 vs 0.559 (measured)
+        # the forest binned too (core.matching.binnedforest): on those rows 30 trees of 8,191
+        # splits in 5-6 s instead of 22 s, validation F0.5 0.693 vs 0.687 (measured)
         "matcher": {
             "search": "halving",
             "coarse": {"builder": "binned"},
-            "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0]},
+            "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0],
+                     "builder": "binned"},
         },
         # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
         # most 318 per keypoint on 7-Scenes redkitchen) rather than 6: more true matches reach
@@ -91,7 +94,8 @@ PRESETS: dict[str, dict[str, Any]] = {
 # start builds in a few minutes instead of running the whole grid.
 PRESETS["demo"] = PRESETS["fast"] | {"matcher": {
     "coarse": {"max_splits": [1023], "positive_weight": [16.0], "builder": "binned"},
-    "fine": {"n_trees": [30], "max_splits": [8191], "positive_weight": [2.0]}}}
+    "fine": {"n_trees": [30], "max_splits": [8191], "positive_weight": [2.0],
+             "builder": "binned"}}}
 
 
 def build_config(preset: str = "paper", overrides: Mapping[str, Any] | None = None

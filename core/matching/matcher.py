@@ -16,6 +16,7 @@ loading a map never unpickles code, unlike joblib/pickle of the sklearn objects.
 from __future__ import annotations
 
 import itertools
+import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -50,6 +51,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "positive_weight": [0.5, 1.0],
         "max_features": "sqrt",
         "min_samples_leaf": 1,
+        # "exact": scikit-learn's random forest (the paper's); "binned": the same forest over
+        # <= 255 thresholds per feature (core.matching.binnedforest), 4-8x faster
+        "builder": "exact",
     },
     "n_jobs": -1,
     "seed": 0,
@@ -175,6 +179,13 @@ def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None
                                       class_weight={0: 1.0, 1: float(w)}, random_state=seed)
     nt, splits, w, seed = spec[1:5]
     fc = cfg["fine"]
+    if fc.get("builder", "exact") == "binned":
+        from core.matching.binnedforest import BinnedForestClassifier
+
+        return BinnedForestClassifier(
+            int(nt), int(splits), float(w), fc["max_features"], int(fc["min_samples_leaf"]),
+            seed, first=int(spec[5]) if len(spec) > 5 else 0,
+            n_threads=1 if n_jobs == 1 else (os.cpu_count() or 1))
     return RandomForestClassifier(
         n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
         class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
@@ -193,12 +204,18 @@ def _grid_task(spec: tuple[Any, ...], X_tr: np.ndarray, y_tr: np.ndarray, X_va: 
 
 
 def _fit_task(spec: tuple[Any, ...], X: np.ndarray, y: np.ndarray, cfg: Mapping[str, Any],
-              n_jobs: int | None) -> list[Any]:
+              n_jobs: int | None, binning: Any = None) -> list[Any]:
     """The fitted trees of one final-fit task: the coarse tree, or trees [a, b) of the forest
-    for spec ("forest", b, max_splits, positive_weight, seed, a) (TREES_PER_TASK)."""
+    for spec ("forest", b, max_splits, positive_weight, seed, a) (TREES_PER_TASK).
+    ``binning``: X's core.matching.binnedforest.Binning for a binned forest (computed once
+    for all tasks)."""
     m = _estimator(spec, cfg, n_jobs)
     if spec[0] == "tree":
         return [m.fit(X, y)]
+    from core.matching.binnedforest import BinnedForestClassifier
+
+    if isinstance(m, BinnedForestClassifier):  # its first tree is in the estimator already
+        return list(m.fit(X, y, binning).estimators_)
     first = int(spec[5]) if len(spec) > 5 else 0
     if first:
         m.set_params(warm_start=True)
@@ -284,10 +301,16 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
              *forest_specs(int(best_f["n_trees"]), best_f["max_splits"],
                            best_f["positive_weight"], seed)]
     full = len(fit) == len(X)  # every row, in order: no copy
+    X_fit, y_fit = (X, y) if full else (X[fit], y[fit])
+    binning = None
+    if cfg["fine"].get("builder", "exact") == "binned":
+        from core.matching.binnedforest import Binning
+
+        binning = Binning.of(X_fit, seed)  # once, for every slice of the forest
     # in this process the coarse tree (one core) fits beside the forest's slices (each on
     # n_jobs threads), so no core idles while it runs; the trees are the same either way
-    trees = par.map(_fit_task, final, {"X": X if full else X[fit], "y": y if full else y[fit],
-                                       "cfg": cfg, "n_jobs": n_jobs},
+    trees = par.map(_fit_task, final, {"X": X_fit, "y": y_fit, "cfg": cfg, "n_jobs": n_jobs,
+                                       "binning": binning},
                     threads=2 if par.in_process else 1)
     report = {
         "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),

@@ -38,19 +38,21 @@ import numpy as np
 from core.errors import InvalidInputError
 
 SEARCHES = ("grid", "halving")
-BUILDERS = ("exact", "binned")  # matcher.coarse.builder (core.matching.binned)
+# matcher.coarse.builder (core.matching.binned), matcher.fine.builder (.binnedforest)
+BUILDERS = ("exact", "binned")
 
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     """Raise InvalidInputError unless ``matcher.search``, ``matcher.halving`` and
-    ``matcher.coarse.builder`` are usable."""
+    ``matcher.coarse.builder`` / ``matcher.fine.builder`` are usable."""
     if cfg.get("search") not in SEARCHES:
         raise InvalidInputError(f"matcher.search must be one of {list(SEARCHES)}, "
                                 f"got {cfg.get('search')!r}")
-    builder = cfg.get("coarse", {}).get("builder", "exact")
-    if builder not in BUILDERS:
-        raise InvalidInputError(f"matcher.coarse.builder must be one of {list(BUILDERS)}, "
-                                f"got {builder!r}")
+    for stage in ("coarse", "fine"):
+        builder = cfg.get(stage, {}).get("builder", "exact")
+        if builder not in BUILDERS:
+            raise InvalidInputError(f"matcher.{stage}.builder must be one of "
+                                    f"{list(BUILDERS)}, got {builder!r}")
     h = cfg.get("halving", {})
     for key, lo in (("eta", 2), ("min_rows", 1)):
         v = h.get(key)
