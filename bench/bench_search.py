@@ -1,12 +1,13 @@
 """Benchmark: the Descriptor-Matcher's hyper-parameter searches on a scene's cached training set.
 
     .venv/bin/python bench/bench_search.py --scene SCENE --work-dir WORK \
-        [--preset fast] [--searches grid,halving,halving:exact] [--config '{"matcher": {...}}'] \
-        [--rows-cache /tmp/rows.npz] --out bench/results/search.json
+        [--preset fast] [--searches grid,halving,halving:exact:binned] \
+        [--config '{"matcher": {...}}'] [--rows-cache /tmp/rows.npz] \
+        --out bench/results/search.json
 
 A search is ``grid`` or ``halving``, optionally with the coarse tree's builder after a colon
-(``halving:exact``, ``halving:binned``; default: the preset's), so that builders compare in
-one run.
+and the forest's after a second one (``halving:exact``, ``halving:binned:exact``,
+``grid:binned:binned``; default: the preset's), so that builders compare in one run.
 
 The training pairs come from the build's work directory (core.mapbuild's cached 3D features
 and per-image pairs; only the negatives are drawn again, as a build does), so the scene must
@@ -121,10 +122,13 @@ def main() -> int:
         "scene": a.scene, "preset": a.preset, "config": json.loads(a.config),
         "n_rows": len(y), "load_seconds": load_s, "searches": {}}
     for s in a.searches.split(","):
-        search, _, builder = s.partition(":")
+        search, _, builders = s.partition(":")
+        coarse_builder, _, fine_builder = builders.partition(":")
         mcfg = merge_config(DEFAULT_CONFIG, cfg["matcher"] | {"search": search}, "matcher")
-        if builder:
-            mcfg["coarse"] = mcfg["coarse"] | {"builder": builder}
+        if coarse_builder:
+            mcfg["coarse"] = mcfg["coarse"] | {"builder": coarse_builder}
+        if fine_builder:
+            mcfg["fine"] = mcfg["fine"] | {"builder": fine_builder}
         t = time.perf_counter()
         try:
             m = train_matcher(X, y, dim2d, mcfg)
@@ -135,6 +139,7 @@ def main() -> int:
         rep = m.report
         res = {"seconds": wall, "search_seconds": rep["search_seconds"],
                "builder": mcfg["coarse"].get("builder", "exact"),
+               "fine_builder": mcfg["fine"].get("builder", "exact"),
                "final_fit_seconds": rep["train_seconds"] - rep["search_seconds"],
                "coarse": rep["coarse"], "fine": rep["fine"],
                "coarse_grid": rep["coarse_grid"], "fine_grid": rep["fine_grid"],
@@ -143,8 +148,8 @@ def main() -> int:
         c, f, f05 = rep["coarse"], rep["fine"], res["holdout"].get("fine_f05", float("nan"))
         print(f"{s:15s} {wall:7.1f} s (search {rep['search_seconds']:.1f} s)  coarse "
               f"{c['max_splits']}/{c['positive_weight']} val F2 {c.get('f2', float('nan')):.4f}"
-              f"  fine {f['n_trees']}/"
-              f"{f['max_splits']}/{f['positive_weight']}  holdout F0.5 {f05:.4f}", flush=True)
+              f"  fine {f['n_trees']}/{f['max_splits']}/{f['positive_weight']} val F0.5 "
+              f"{f.get('f05', float('nan')):.4f}  holdout F0.5 {f05:.4f}", flush=True)
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(out, indent=1, default=float) + "\n")
     return 0
