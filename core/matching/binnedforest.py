@@ -59,6 +59,13 @@ class Binning:
     edges: list[np.ndarray]
     codes: np.ndarray
 
+    def flat_edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """All features' thresholds in one float32 array and where each feature's start."""
+        sizes = np.array([len(e) for e in self.edges], np.int64)
+        first = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        flat = np.concatenate(self.edges) if len(self.edges) else np.zeros(0, np.float32)
+        return flat.astype(np.float32), first
+
     @classmethod
     def of(cls, X: np.ndarray, seed: int, max_rows: int = BIN_ROWS) -> Binning:
         """The binning of rows X (M, F) float32: ``split_edges`` of each feature over at most
@@ -162,11 +169,11 @@ class BinnedForestClassifier:
         thr = np.full(len(left), -2.0)
         # the middle of the node's gap: between the edges above its last code on the left
         # and below its first code on the right (the partition of the rows is the same)
-        for i in np.flatnonzero(inner):
-            e = b.edges[feat[i]]
-            lo, hi = e[code[i]], e[code_r[i] - 1]
-            mid = np.float32((float(lo) + float(hi)) / 2)
-            thr[i] = float(min(max(mid, lo), hi))
+        flat, first = b.flat_edges()
+        at = first[feat[inner]]
+        lo, hi = flat[at + code[inner]], flat[at + code_r[inner] - 1]
+        mid = ((lo.astype(np.float64) + hi.astype(np.float64)) / 2).astype(np.float32)
+        thr[inner] = np.minimum(np.maximum(mid, lo), hi).astype(np.float64)
         value = np.stack([W0, W1], axis=1)[:, None, :]
         return BinnedTree(NodeArrays(left, right, np.where(inner, feat, -2), thr, value,
                                      int(depth), gain), self.classes_)
