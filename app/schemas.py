@@ -26,10 +26,12 @@ def config_schema() -> dict[str, Any]:
     options, nested as there; an unknown key or a non-object where the defaults hold an object
     is refused (400), and so are localize.min_probability outside [0.5, 1), min_confidence
     outside [0, 1], a non-positive prior_max_distance_m, cloud.voxel_size or
-    cloud.max_points, and a matcher.search, matcher.halving or matcher.coarse / fine.builder that
+    cloud.max_points, a matcher.fine.bins other than two integers in [2, 65,536], and a
+    matcher.search, matcher.halving or matcher.coarse / fine.builder that
     core.matching.search.check_config refuses. Option values are otherwise not
     checked when the job is submitted (a job with unusable ones fails)."""
     from core.localize_config import MATCHER_CUT
+    from core.matching.binnedforest import MAX_BINS
     from core.matching.search import BUILDERS, SEARCHES
     from core.presets import STAGE_DEFAULTS
 
@@ -58,6 +60,9 @@ def config_schema() -> dict[str, Any]:
     for stage in ("coarse", "fine"):
         schema["properties"]["matcher"]["properties"][stage]["properties"]["builder"] = {
             "enum": list(BUILDERS)}
+    schema["properties"]["matcher"]["properties"]["fine"]["properties"]["bins"] = {
+        "type": "array", "minItems": 2, "maxItems": 2,
+        "items": {"type": "integer", "minimum": 2, "maximum": MAX_BINS}}
     return schema
 
 

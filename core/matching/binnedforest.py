@@ -7,7 +7,8 @@ with up to 8,192 leaves takes ~28 s on two cores, and a map build fits four of t
 search rungs, the final fit, the calibration's fold matcher). This forest grows each tree the
 same way (a bootstrap sample, best first, ``max_splits`` splits, class-weighted Gini gain,
 ``max_features`` features drawn per node) but chooses each split among at most 255
-thresholds per feature, the training rows' quantiles (core.matching.binned.bin_edges), from
+thresholds per feature (``matcher.fine.bins``: codes per feature of the image descriptor's
+columns and of the scan descriptor's, 256 each by default), the training rows' quantiles, from
 a histogram of the node's codes (core.matching.forestkernel, compiled). Trees are stored like
 exact ones (thresholds in feature units, leaves the class-weighted positive fraction of their
 in-bag rows), so maps, the search's tree reuse and the compiled evaluator are unchanged.
@@ -28,7 +29,8 @@ import numpy as np
 from core.errors import InvalidInputError
 from core.matching.binned import NodeArrays
 
-N_BINS = 256          # codes per feature at most (uint8)
+N_BINS = 256          # codes per feature at most by default (uint8; up to 65,536: uint16)
+MAX_BINS = 65_536     # matcher.fine.bins at most (core.matching.search.check_config)
 BIN_ROWS = 100_000    # rows the thresholds are taken from (subsampled, seeded)
 TIE = 1e-7            # values closer than this are one value (scikit-learn's FEATURE_THRESHOLD)
 
@@ -51,10 +53,24 @@ def split_edges(values: np.ndarray, n_bins: int = N_BINS) -> np.ndarray:
     return np.where(mid >= right, left, mid)  # float32 rounding: never the right value
 
 
+def column_bins(n_features: int, dim2d: int, bins: int | Sequence[int]) -> np.ndarray:
+    """(n_features,) int64 codes per feature: ``bins`` for every column, or (codes of the first
+    ``dim2d`` columns, codes of the rest)."""
+    if isinstance(bins, int | np.integer):
+        out = np.full(n_features, int(bins), np.int64)
+    else:
+        b2, b3 = (int(b) for b in bins)
+        out = np.where(np.arange(n_features) < dim2d, b2, b3).astype(np.int64)
+    if len(out) and (out.min() < 2 or out.max() > MAX_BINS):
+        raise InvalidInputError(f"codes per feature must be in [2, {MAX_BINS}], got {bins!r}")
+    return out
+
+
 @dataclass(frozen=True)
 class Binning:
     """Quantile thresholds of a training set and its rows' codes. edges: per feature, the
-    increasing float32 thresholds; codes: (M, F) uint8 (code <= k iff x <= edges[k])."""
+    increasing float32 thresholds; codes: (M, F) uint8, or uint16 where a feature has more
+    than 256 codes (code <= k iff x <= edges[k])."""
 
     edges: list[np.ndarray]
     codes: np.ndarray
@@ -67,20 +83,24 @@ class Binning:
         return flat.astype(np.float32), first
 
     @classmethod
-    def of(cls, X: np.ndarray, seed: int, max_rows: int = BIN_ROWS) -> Binning:
+    def of(cls, X: np.ndarray, seed: int, max_rows: int = BIN_ROWS,
+           n_bins: np.ndarray | None = None) -> Binning:
         """The binning of rows X (M, F) float32: ``split_edges`` of each feature over at most
-        ``max_rows`` rows (a subsample seeded ``seed``)."""
+        ``max_rows`` rows (a subsample seeded ``seed``), into ``n_bins`` (F,) codes per feature
+        (default N_BINS each)."""
         X = np.asarray(X, np.float32)
+        nb = np.full(X.shape[1], N_BINS, np.int64) if n_bins is None else np.asarray(n_bins)
+        dtype = np.uint8 if nb.size == 0 or nb.max() <= 256 else np.uint16
         rows = X
         if len(X) > max_rows:
             pick = np.random.default_rng(seed).choice(len(X), max_rows, replace=False)
             rows = X[np.sort(pick)]
-        edges, codes = [], np.empty(X.shape, np.uint8, order="F")
+        edges, codes = [], np.empty(X.shape, dtype, order="F")
         for f0 in range(0, X.shape[1], 16):  # 16 columns at a time made contiguous
             sub = np.asfortranarray(rows[:, f0:f0 + 16])
             block = np.asfortranarray(X[:, f0:f0 + 16])
             for j in range(block.shape[1]):
-                e = split_edges(sub[:, j])
+                e = split_edges(sub[:, j], int(nb[f0 + j]))
                 edges.append(e)
                 codes[:, f0 + j] = np.searchsorted(e, block[:, j], side="left")
         return cls(edges, codes)
@@ -115,11 +135,15 @@ class BinnedForestClassifier:
     """Trees ``first`` .. ``n_estimators`` - 1 of a binned random forest (module docstring)
     with ``max_splits`` splits each and class weights {0: 1, 1: positive_weight}; the
     scikit-learn estimator surface the matcher uses (fit, predict_proba, estimators_,
-    classes_). Trees are grown on ``n_threads`` threads (the compiled growth releases the GIL)."""
+    classes_). Trees are grown on ``n_threads`` threads (the compiled growth releases the GIL).
+    ``bins``: codes per feature, one count or (the first ``dim2d`` columns', the rest's)."""
 
     def __init__(self, n_estimators: int, max_splits: int, positive_weight: float,
                  max_features: Any, min_samples_leaf: int, seed: int, first: int = 0,
-                 n_threads: int = 1, bootstrap: bool = True) -> None:
+                 n_threads: int = 1, bootstrap: bool = True,
+                 bins: int | Sequence[int] = N_BINS, dim2d: int = 0) -> None:
+        self.bins = bins if isinstance(bins, int) else tuple(int(b) for b in bins)
+        self.dim2d = int(dim2d)
         self.bootstrap = bool(bootstrap)
         self.n_estimators = int(n_estimators)
         self.max_splits = int(max_splits)
@@ -135,8 +159,10 @@ class BinnedForestClassifier:
     def fit(self, X: np.ndarray, y: np.ndarray, binning: Binning | None = None
             ) -> BinnedForestClassifier:
         """X: (M, F) float32 rows; y: (M,) labels in {0, 1}; ``binning``: X's binning when
-        already computed (``Binning.of(X, seed)``: the same forest, without binning again)."""
-        b = binning or Binning.of(X, self.seed)
+        already computed (``Binning.of(X, seed, n_bins=...)``: the same forest, without
+        binning again)."""
+        b = binning or Binning.of(X, self.seed,
+                                  n_bins=column_bins(np.shape(X)[1], self.dim2d, self.bins))
         y = np.asarray(y).astype(np.int8)
         n_bins = np.array([len(e) + 1 for e in b.edges], np.int64)
         k = n_features_per_split(self.max_features, b.codes.shape[1])

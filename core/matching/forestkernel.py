@@ -131,9 +131,9 @@ def _best_split(codes, w0, w1, rows, s, e, n_bins, perm, const, max_features, mi
 
 @njit(cache=True, nogil=True)
 def grow(codes, w0, w1, rows, n_bins, max_leaf_nodes, max_features, min_leaf, seed):
-    """Grow one tree on ``codes`` (M, F) uint8 over the in-bag ``rows`` (n,) int64 (sorted),
-    row weights ``w0`` / ``w1`` (M,) float64 (bootstrap count x class weight, on negatives /
-    positives); ``n_bins`` (F,) int64 codes per feature. Returns (left, right, feature,
+    """Grow one tree on ``codes`` (M, F) uint8 or uint16 over the in-bag ``rows`` (n,) int64
+    (sorted), row weights ``w0`` / ``w1`` (M,) float64 (bootstrap count x class weight, on
+    negatives / positives); ``n_bins`` (F,) int64 codes per feature. Returns (left, right, feature,
     code, code_r, W0, W1, gain) per node (left / right -1 at leaves; a row goes left when its
     code <= code; code_r is the least code right of it in the node) and the tree's depth."""
     F = codes.shape[1]

@@ -54,6 +54,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         # "exact": scikit-learn's random forest (the paper's); "binned": the same forest over
         # <= 255 thresholds per feature (core.matching.binnedforest), 4-8x faster
         "builder": "exact",
+        # binned builder: codes per feature of the image descriptor's columns and of the scan
+        # descriptor's (each 2-65,536; over 256 the codes take two bytes)
+        "bins": [256, 256],
     },
     "n_jobs": -1,
     "seed": 0,
@@ -161,9 +164,11 @@ def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.
 TREES_PER_TASK = 4
 
 
-def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None) -> Any:
+def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None,
+               dim2d: int = 0) -> Any:
     """A fresh scikit-learn estimator: ("tree", max_splits, positive_weight, seed) or
-    ("forest", n_trees, max_splits, positive_weight, seed[, first tree of the task])."""
+    ("forest", n_trees, max_splits, positive_weight, seed[, first tree of the task]), on rows
+    whose first ``dim2d`` columns are the image descriptor's."""
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
 
@@ -185,7 +190,8 @@ def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None
         return BinnedForestClassifier(
             int(nt), int(splits), float(w), fc["max_features"], int(fc["min_samples_leaf"]),
             seed, first=int(spec[5]) if len(spec) > 5 else 0,
-            n_threads=1 if n_jobs == 1 else (os.cpu_count() or 1))
+            n_threads=1 if n_jobs == 1 else (os.cpu_count() or 1),
+            bins=tuple(fc.get("bins", (256, 256))), dim2d=dim2d)
     return RandomForestClassifier(
         n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
         class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
@@ -193,23 +199,23 @@ def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None
 
 
 def _grid_task(spec: tuple[Any, ...], X_tr: np.ndarray, y_tr: np.ndarray, X_va: np.ndarray,
-               y_va: np.ndarray, cfg: Mapping[str, Any], n_jobs: int | None
+               y_va: np.ndarray, cfg: Mapping[str, Any], n_jobs: int | None, dim2d: int = 0
                ) -> tuple[float, float, float]:
     """One grid point: fit on the training part, (F-beta, precision, recall) on the
     validation part (F2 for the coarse tree, F0.5 for the forest)."""
-    m = _estimator(spec, cfg, n_jobs).fit(X_tr, y_tr)
+    m = _estimator(spec, cfg, n_jobs, dim2d).fit(X_tr, y_tr)
     if spec[0] == "tree":
         return _fbeta(y_va, m.predict(X_va) == 1, 2.0)
     return _fbeta(y_va, m.predict_proba(X_va)[:, 1] > 0.5, 0.5)
 
 
 def _fit_task(spec: tuple[Any, ...], X: np.ndarray, y: np.ndarray, cfg: Mapping[str, Any],
-              n_jobs: int | None, binning: Any = None) -> list[Any]:
+              n_jobs: int | None, binning: Any = None, dim2d: int = 0) -> list[Any]:
     """The fitted trees of one final-fit task: the coarse tree, or trees [a, b) of the forest
     for spec ("forest", b, max_splits, positive_weight, seed, a) (TREES_PER_TASK).
     ``binning``: X's core.matching.binnedforest.Binning for a binned forest (computed once
     for all tasks)."""
-    m = _estimator(spec, cfg, n_jobs)
+    m = _estimator(spec, cfg, n_jobs, dim2d)
     if spec[0] == "tree":
         return [m.fit(X, y)]
     from core.matching.binnedforest import BinnedForestClassifier
@@ -273,7 +279,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     if specs:
         say("matcher: grid", 0.0)
         shared = {"X_tr": X[tr], "y_tr": y[tr], "X_va": X[va], "y_va": y[va], "cfg": cfg,
-                  "n_jobs": n_jobs}
+                  "n_jobs": n_jobs, "dim2d": dim2d}
         for step, (spec, (f, pr, rc)) in enumerate(zip(
                 specs, par.imap(_grid_task, specs, shared), strict=True)):
             say("matcher: grid", (step + 1) / total)
@@ -292,7 +298,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
                "positive_weight": grid_f[0][2]})
     if cfg["search"] == "halving":
         results_c, results_f, best_c, best_f = search.halving_search(
-            X, y, tr, va, grid_c, grid_f, cfg, par, n_jobs, say)
+            X, y, tr, va, grid_c, grid_f, cfg, par, n_jobs, say, dim2d)
     search_seconds = time.perf_counter() - t0
 
     fit = _subsample(len(X), int(cfg["fit_max_samples"]), y, rng)
@@ -304,13 +310,15 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     X_fit, y_fit = (X, y) if full else (X[fit], y[fit])
     binning = None
     if cfg["fine"].get("builder", "exact") == "binned":
-        from core.matching.binnedforest import Binning
+        from core.matching.binnedforest import Binning, column_bins
 
-        binning = Binning.of(X_fit, seed)  # once, for every slice of the forest
+        binning = Binning.of(X_fit, seed, n_bins=column_bins(X.shape[1], dim2d,
+                                                              cfg["fine"]["bins"]))
+        # once, for every slice of the forest
     # in this process the coarse tree (one core) fits beside the forest's slices (each on
     # n_jobs threads), so no core idles while it runs; the trees are the same either way
     trees = par.map(_fit_task, final, {"X": X_fit, "y": y_fit, "cfg": cfg, "n_jobs": n_jobs,
-                                       "binning": binning},
+                                       "binning": binning, "dim2d": dim2d},
                     threads=2 if par.in_process else 1)
     report = {
         "n_rows": len(X), "n_positive": int(y.sum()), "n_fit_rows": len(fit),

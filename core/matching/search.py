@@ -53,6 +53,14 @@ def check_config(cfg: Mapping[str, Any]) -> None:
         if builder not in BUILDERS:
             raise InvalidInputError(f"matcher.{stage}.builder must be one of "
                                     f"{list(BUILDERS)}, got {builder!r}")
+    from core.matching.binnedforest import MAX_BINS
+
+    bins = cfg.get("fine", {}).get("bins", [256, 256])
+    if not (isinstance(bins, list | tuple) and len(bins) == 2 and all(
+            not isinstance(b, bool) and isinstance(b, int | float) and float(b).is_integer()
+            and 2 <= b <= MAX_BINS for b in bins)):
+        raise InvalidInputError(f"matcher.fine.bins must be two integers in [2, {MAX_BINS}] "
+                                f"(codes per image / scan descriptor feature), got {bins!r}")
     h = cfg.get("halving", {})
     for key, lo in (("eta", 2), ("min_rows", 1)):
         v = h.get(key)
@@ -105,7 +113,7 @@ def pruned_proba(est: Any, X: np.ndarray, max_splits: int) -> np.ndarray:
 
 def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndarray,
                  y: np.ndarray, X_va: np.ndarray, y_va: np.ndarray, cfg: Mapping[str, Any],
-                 n_jobs: int | None) -> list[tuple[float, float, float]]:
+                 n_jobs: int | None, dim2d: int = 0) -> list[tuple[float, float, float]]:
     """One family: fit ``spec`` (the largest tree / forest of one positive weight) on X, y;
     (F-beta, precision, recall) on the validation rows of each (n_trees, max_splits) point,
     from the fitted trees cut to that size (F2 for the coarse tree, F0.5 for the forest)."""
@@ -114,7 +122,7 @@ def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndar
     spec, points = item
     from core.matching.binned import BinnedTreeClassifier
 
-    m = _estimator(spec, cfg, n_jobs).fit(X, y)
+    m = _estimator(spec, cfg, n_jobs, dim2d).fit(X, y)
     if isinstance(m, BinnedTreeClassifier):
         # numbered depth first, cut by the replayed split order (core.matching.binned)
         return [_fbeta(y_va, m.pruned_proba(X_va, splits) > 0.5, 2.0) for _, splits in points]
@@ -149,13 +157,14 @@ def _family(stage: str, points: Sequence[Point], w: float, seed: int
 def halving_search(X: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.ndarray,
                    grid_c: Sequence[tuple[int, float]], grid_f: Sequence[Point],
                    cfg: Mapping[str, Any], par: Any, n_jobs: int | None,
-                   say: Callable[[str, float], None]
+                   say: Callable[[str, float], None], dim2d: int = 0
                    ) -> tuple[list[dict[str, Any]], list[dict[str, Any]], dict[str, Any],
                               dict[str, Any]]:
     """Successive halving (module docstring) of the coarse grid ``grid_c`` (max_splits,
     positive_weight) and the fine grid ``grid_f`` (n_trees, max_splits, positive_weight) on
     the training rows ``tr`` (a random order) and validation rows ``va`` of X (M, F) float32,
-    y (M,). A one-point grid is not searched. ``par``: a core.parallel.Parallel.
+    y (M,), whose first ``dim2d`` columns are the image descriptor's. A one-point grid is not
+    searched. ``par``: a core.parallel.Parallel.
 
     Sizes come free with tree reuse, so the rungs eliminate positive weights (families): a
     family's score is its best point's; after E = n_rungs(families, eta) smaller rungs one
@@ -182,7 +191,7 @@ def halving_search(X: np.ndarray, y: np.ndarray, tr: np.ndarray, va: np.ndarray,
         items = [(k, _family(k, points[k], w, seed)) for k in stages for w in alive[k]]
         part = tr[:n]
         shared = {"X": X[part], "y": y[part], "X_va": X_va, "y_va": y_va, "cfg": cfg,
-                  "n_jobs": n_jobs}
+                  "n_jobs": n_jobs, "dim2d": dim2d}
         got = par.map(_family_task, [fam for _, fam in items], shared, threads=threads)
         del shared
         fam_score: dict[tuple[str, float], float] = {}

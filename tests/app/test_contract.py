@@ -112,7 +112,7 @@ def test_create_map_bodies_are_as_strict_as_the_server(doc: dict[str, Any]) -> N
     mp = _body(doc, "post", "/maps", "multipart/form-data")
     cfg = {"localize": {"min_probability": 0.6}, "features3d": {"sift3d": {"edge_ratio": 5}},
            "matcher": {"search": "halving", "halving": {"eta": 2},
-                       "coarse": {"builder": "binned"}}}
+                       "coarse": {"builder": "binned"}, "fine": {"bins": [256, 1024]}}}
     accepted = [{"map_id": "x", "scene_path": "s"},
                 {"map_id": "x", "scene_path": "s", "preset": "paper", "config": cfg}]
     refused = [{"map_id": "x"},  # neither archive nor scene_path: 400
@@ -129,7 +129,11 @@ def test_create_map_bodies_are_as_strict_as_the_server(doc: dict[str, Any]) -> N
                {"map_id": "x", "scene_path": "s", "config": {"matcher": {"search": None}}},
                {"map_id": "x", "scene_path": "s", "config": {"matcher": {"halving": {"eta": 1}}}},
                {"map_id": "x", "scene_path": "s",
-                "config": {"matcher": {"coarse": {"builder": None}}}}]
+                "config": {"matcher": {"coarse": {"builder": None}}}},
+               {"map_id": "x", "scene_path": "s",
+                "config": {"matcher": {"fine": {"bins": [256, 100_000]}}}},
+               {"map_id": "x", "scene_path": "s",
+                "config": {"matcher": {"fine": {"bins": 256}}}}]
     assert [_valid(js, b) for b in accepted] == [True] * len(accepted)
     assert [_valid(js, b) for b in refused] == [False] * len(refused)
     assert _valid(mp, {"map_id": "x", "archive": "...", "config": cfg})

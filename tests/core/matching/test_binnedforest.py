@@ -7,7 +7,12 @@ from sklearn.tree import DecisionTreeClassifier
 
 from core.errors import InvalidInputError
 from core.matching import search
-from core.matching.binnedforest import BinnedForestClassifier, Binning, split_edges
+from core.matching.binnedforest import (
+    BinnedForestClassifier,
+    Binning,
+    column_bins,
+    split_edges,
+)
 from core.matching.matcher import _fbeta, train_matcher
 from core.matching.trees import TreeEnsemble
 
@@ -122,6 +127,47 @@ def test_matcher_with_binned_forest() -> None:
         i = np.arange(2000)
         p = m.fine.predict_pairs(X[:2000, :10], X[:2000, 10:], i, i)
         assert _fbeta(y[:2000], p > 0.5, 0.5)[0] > 0.5
+
+
+def test_more_codes_for_the_scan_descriptor_columns() -> None:
+    X, y = continuous_problem(8, 8000)
+    nb = column_bins(16, 10, (256, 1024))
+    assert nb.tolist() == [256] * 10 + [1024] * 6
+    b = Binning.of(X, 0, n_bins=nb)
+    assert b.codes.dtype == np.uint16
+    assert b.codes.flags.f_contiguous
+    assert [len(e) for e in b.edges] == [255] * 10 + [1023] * 6
+    for j in (0, 12):  # code <= k iff x <= edges[k]
+        assert np.array_equal(b.codes[:, j], np.searchsorted(b.edges[j], X[:, j]))
+    m = BinnedForestClassifier(4, 255, 2.0, "sqrt", 1, seed=0, bins=(256, 1024),
+                               dim2d=10).fit(X, y)
+    assert _fbeta(y, m.predict_proba(X)[:, 1] > 0.5, 0.5)[0] > 0.6
+    # the scan columns' thresholds come from their 1,023 edges, most of them not among 255
+    coarse = Binning.of(X, 0).edges
+    fine_only = []
+    for t in m.estimators_:
+        inner = t.tree_.children_left >= 0
+        for f, v in zip(t.tree_.feature[inner], t.tree_.threshold[inner], strict=True):
+            if f >= 10:
+                fine_only.append(not np.any(np.isclose(coarse[f], v, rtol=0, atol=1e-7)))
+    assert len(fine_only) > 20
+    assert np.mean(fine_only) > 0.5
+    # (256, 256) is the default forest, bit for bit
+    a = BinnedForestClassifier(2, 63, 2.0, "sqrt", 1, seed=1).fit(X, y)
+    c = BinnedForestClassifier(2, 63, 2.0, "sqrt", 1, seed=1, bins=(256, 256), dim2d=10
+                               ).fit(X, y)
+    for t, u in zip(a.estimators_, c.estimators_, strict=True):
+        assert np.array_equal(t.tree_.threshold, u.tree_.threshold)
+    with pytest.raises(InvalidInputError, match="codes per feature"):
+        column_bins(16, 10, (256, 70_000))
+
+
+@pytest.mark.parametrize("bins", [[256], [1, 256], [256, 65_537], [256.5, 256], "many",
+                                  [True, 256]])
+def test_bad_bins_are_refused(bins: object) -> None:
+    X, y = integer_problem(2, 500)
+    with pytest.raises(InvalidInputError, match=r"fine\.bins"):
+        train_matcher(X, y, 6, {"fine": {"builder": "binned", "bins": bins}})
 
 
 def test_bad_builder_and_max_features_are_refused() -> None:
