@@ -191,7 +191,7 @@ def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None
             int(nt), int(splits), float(w), fc["max_features"], int(fc["min_samples_leaf"]),
             seed, first=int(spec[5]) if len(spec) > 5 else 0,
             n_threads=1 if n_jobs == 1 else (os.cpu_count() or 1),
-            bins=tuple(fc.get("bins", (256, 256))), dim2d=dim2d)
+            bins=tuple(fc["bins"]), dim2d=dim2d)
     return RandomForestClassifier(
         n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
         class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
@@ -312,9 +312,9 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     if cfg["fine"].get("builder", "exact") == "binned":
         from core.matching.binnedforest import Binning, column_bins
 
+        # once, for every slice of the forest
         binning = Binning.of(X_fit, seed, n_bins=column_bins(X.shape[1], dim2d,
                                                               cfg["fine"]["bins"]))
-        # once, for every slice of the forest
     # in this process the coarse tree (one core) fits beside the forest's slices (each on
     # n_jobs threads), so no core idles while it runs; the trees are the same either way
     trees = par.map(_fit_task, final, {"X": X_fit, "y": y_fit, "cfg": cfg, "n_jobs": n_jobs,
