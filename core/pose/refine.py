@@ -15,6 +15,13 @@ structural slack. After the paper's pose (MLESAC + P3P + refinement), this stage
 4. solves the pose from those matches with PoseLib LO-RANSAC (threshold ``threshold_px``,
    Cauchy bundle adjustment), seeded with the coarse pose; ``rounds`` > 1 repeats 2-4 around
    the new pose.
+   With ``view_offsets`` the pose is then re-solved with one 2D offset per training view
+   (``solve_view_offsets``); with ``learned_weight`` > 0 that final solve also fits the learned
+   matches within their threshold of the RANSAC pose, each weighted ``learned_weight``
+   against a guided match: the guided matches are precise but inherit the training poses'
+   error, shared by every view where the scan's colour registration is off, which per-view
+   offsets cannot remove; the learned matches come from the cloud itself and carry pixels of
+   noise but no such bias.
 
 The refined pose is kept only when it is at least as well supported as the coarse one, both
 scored on the same matches by the MSAC cost (truncated squared reprojection error, lower is
@@ -67,6 +74,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "learned_threshold_px": 0.0,  # T of the learned matches in the support (0 = pose threshold)
     "max_view_offset_px": 0.0,  # training views disagreeing by more: keep the coarse pose (0 = off)
     "view_offsets": False,   # solve the pose with one 2D offset per training view (zero-sum)
+    # > 0: the final solve also fits the learned matches within their threshold of the
+    # RANSAC pose (no view offset: they come from the cloud, not from a training pose), each
+    # weighted this much against a guided match (0 = the guided matches alone)
+    "learned_weight": 0.0,
     "seed": 0,
 }
 
@@ -91,12 +102,13 @@ class Refinement:
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     pos = ("radius_px", "threshold_px", "distinct_m", "max_descriptor_distance",
-           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px", "max_view_offset_px")
+           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px", "max_view_offset_px",
+           "learned_weight")
     for key in pos:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                 or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_threshold_px",
-                                                     "max_view_offset_px")):
+                                                     "max_view_offset_px", "learned_weight")):
             raise InvalidInputError(f"refine.{key} must be a positive number, got {v!r}")
     r = cfg["ratio"]
     if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r <= 1:
@@ -211,14 +223,18 @@ def view_offset_px(pose: Pose, uv: np.ndarray, X: np.ndarray, view: np.ndarray,
 
 
 def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: Camera,
-                       init: Pose, scale: float, iterations: int = 10
+                       init: Pose, scale: float, iterations: int = 10,
+                       anchor: tuple[np.ndarray, np.ndarray, float, float] | None = None
                        ) -> tuple[Pose, np.ndarray, np.ndarray]:
     """Pose and one 2D offset per training view, jointly (robust Gauss-Newton, Huber at
     ``scale`` px): residual_i = project(pose, X_i) - uv_i + offset[view_i], with the offsets
     summing to zero. A training view whose pose is off shifts all its lifted points in the
     query image alike; its offset absorbs that, and the zero-sum gauge makes the pose the
     views' consensus (independent view errors average out instead of the view with most
-    matches pulling the pose). Returns (pose, offsets (V, 2) px, the views (V,))."""
+    matches pulling the pose). ``anchor`` (uv (K, 2) px, X (K, 3) m, weight, Huber scale px):
+    further matches fitted without an offset, each weighted ``weight`` (the learned matches,
+    whose 3D points come from the cloud and not from a training pose).
+    Returns (pose, offsets (V, 2) px, the views (V,))."""
     vids, inv = np.unique(view, return_inverse=True)
     nv = len(vids)
     R, t = init.R.copy(), init.t.copy()
@@ -243,6 +259,13 @@ def solve_view_offsets(uv: np.ndarray, X: np.ndarray, view: np.ndarray, camera: 
         H += 1e-9 * np.eye(n)
         g = np.zeros(n)
         g[:6] = np.einsum("mki,mk->i", WJ, r)
+        if anchor is not None and len(anchor[0]):
+            ra, Ja, va = reprojection_residuals(R, t, anchor[0], anchor[1], camera)
+            ea = np.linalg.norm(ra, axis=1)
+            wa = np.where(va, anchor[2] * np.minimum(1.0, anchor[3] / np.maximum(ea, 1e-9)), 0.0)
+            WJa = wa[:, None, None] * Ja
+            H[:6, :6] += np.einsum("mki,mkj->ij", WJa, Ja)
+            g[:6] += np.einsum("mki,mk->i", WJa, ra)
         g[6::2] = np.bincount(inv, weights=w * r[:, 0], minlength=nv)
         g[7::2] = np.bincount(inv, weights=w * r[:, 1], minlength=nv)
         K = np.block([[H, C.T], [C, np.zeros((2, 2))]])
@@ -325,12 +348,21 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
         if found is None:
             break
         pose = found
-        if cfg["view_offsets"]:
+        lw = float(cfg["learned_weight"])
+        if cfg["view_offsets"] or lw > 0:
             p, _, front = project_points(camera, pose.transform(X))
             near = front & (np.sum((p - uv) ** 2, axis=1) < (3 * thr) ** 2)
+            anchor = None
+            if lw > 0 and len(l2):
+                pl, _, fl = project_points(camera, pose.transform(l3))
+                inl = fl & (np.sum((pl - l2) ** 2, axis=1) < lthr * lthr)
+                anchor = (l2[inl], l3[inl], lw, lthr / 2)
+            # without view offsets, one view for all: the zero-sum gauge pins its offset at 0
+            view_of = (lifted.image[li][near] if cfg["view_offsets"]
+                       else np.zeros(int(near.sum()), np.int64))
             if near.sum() >= int(cfg["min_inliers"]):
-                pose, _, _ = solve_view_offsets(uv[near], X[near], lifted.image[li][near],
-                                                camera, pose, thr / 2)
+                pose, _, _ = solve_view_offsets(uv[near], X[near], view_of, camera, pose,
+                                                thr / 2, anchor=anchor)
     nan = float("nan")
     if len(uv) < int(cfg["min_inliers"]) or pose is coarse:
         n_in = _support(coarse, uv, X, camera, thr, None)[1]

@@ -115,7 +115,8 @@ def test_nearest_views_prefers_close_aligned_cameras():
 
 
 @pytest.mark.parametrize("bad", [{"radius_px": 0}, {"ratio": 1.5}, {"views": 0},
-                                 {"threshold_px": float("nan")}, {"enabled": "yes"}])
+                                 {"threshold_px": float("nan")}, {"enabled": "yes"},
+                                 {"learned_weight": -1.0}, {"learned_weight": True}])
 def test_bad_config_is_rejected(bad):
     rng = np.random.default_rng(3)
     truth, _, uv, desc, lifted = _scene(rng, n=60)
@@ -151,6 +152,30 @@ def test_view_offsets_average_out_training_view_errors():
     assert np.abs(off).max() < 1e-6
     assert pose_errors(truth, pose)[0] < 1e-6
     assert vids.tolist() == sorted(set(view.tolist()))
+
+
+def test_learned_matches_anchor_a_shift_shared_by_every_view():
+    """Every training view's lifted points shifted alike (as by a colour-depth registration
+    error common to the scan's images): the view offsets cannot tell that from the pose and
+    follow it; the learned matches (from the cloud itself, pixels of noise) in the final
+    solve pull the pose back towards the truth."""
+    rng = np.random.default_rng(6)
+    truth, pts, uv, desc, lifted = _scene(rng, n=3000)
+    moved = dataclasses.replace(lifted, xyz=lifted.xyz + np.array([0.0, 0.02, -0.01]))
+    coarse = _perturb(truth, 0.2, 0.01)
+    learned = (uv + rng.normal(0, 1.0, uv.shape), pts, 15.0)  # the fast preset's threshold
+    cfg = {"enabled": True, "view_offsets": True}
+    views_only = refine_pose(coarse, uv, desc, CAM, moved, cfg, learned)
+    joint = refine_pose(coarse, uv, desc, CAM, moved, cfg | {"learned_weight": 2.0}, learned)
+    e_views = pose_errors(truth, views_only.cam_from_world)[0]
+    e_joint = pose_errors(truth, joint.cam_from_world)[0]
+    assert joint.accepted
+    assert e_views > 0.01  # follows the shared shift
+    assert e_joint < 0.5 * e_views
+    # without view offsets the joint solve runs too (one gauge-pinned view)
+    plain_joint = refine_pose(coarse, uv, desc, CAM, moved, {"enabled": True,
+                                                              "learned_weight": 2.0}, learned)
+    assert pose_errors(truth, plain_joint.cam_from_world)[0] < e_views
 
 
 def test_degenerate_matches_never_raise():
