@@ -5,8 +5,13 @@ Cross-fitting: a *fold map* is built from the training images minus a held-out s
 consecutive images, evenly spaced over the scene's order): its matcher is trained
 with the hyper-parameters the full map's grid search chose (no search, at most
 ``fit_max_samples`` rows, so a little weaker than the full map's: the calibration errs on the
-cautious side), its shortlist index and lifted views lack the held-out images. The fold map
-then localizes calibration images, each with a known answer:
+cautious side), its shortlist index and lifted views lack the held-out images. With
+``holdout_gap_m`` > 0 the fold map also lacks the training views within that distance of a
+held-out image (not localized themselves; nearest first, at most ``max_gap_fraction`` of the
+views): a held-out image's neighbours along a dense capture are a few centimetres away, a
+query's nearest training view is typically 0.3-0.7 (m + rad) away, and poses (their errors,
+the sigmas fitted to them) from a fold map that still has the neighbours are better than a
+query's. The fold map then localizes calibration images, each with a known answer:
 
 - ``holdout``: the held-out training images at their written poses (good when within
   0.10 m / 5 deg of them),
@@ -66,6 +71,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "min_holdout": 4,
     "max_holdout": 30,
     "holdout_blocks": 3,       # the held-out images form this many runs of consecutive images
+    # training views nearer a held-out image than this (centre distance in m + 1 m per radian
+    # between optical axes) are left out of the fold map too (not localized): a query is
+    # rarely taken where a training image was (0 = off; at most max_gap_fraction of the views)
+    "holdout_gap_m": 0.0,
+    "max_gap_fraction": 0.3,   # share of the training images the gap may leave out, at most
     "fit_max_samples": 200_000,  # rows of the fold matcher's fit
     "crops_per_image": 3,
     "crop_fraction": [0.3, 0.6],  # crop side / image side, uniform in this range
@@ -116,6 +126,11 @@ def check_config(cfg: Mapping[str, Any]) -> None:
                                 "calibrate.degrade_exposure above 0")
     if int(cfg["tiles"]) < 2:
         raise InvalidInputError("calibrate.tiles must be >= 2")
+    g, m = cfg["holdout_gap_m"], cfg["max_gap_fraction"]
+    if isinstance(g, bool) or not isinstance(g, int | float) or not 0.0 <= g < math.inf:
+        raise InvalidInputError(f"calibrate.holdout_gap_m must be a number >= 0, got {g!r}")
+    if isinstance(m, bool) or not isinstance(m, int | float) or not 0.0 <= m < 1.0:
+        raise InvalidInputError(f"calibrate.max_gap_fraction must be in [0, 1), got {m!r}")
 
 
 def holdout_indices(n: int, cfg: Mapping[str, Any]) -> np.ndarray:
@@ -131,6 +146,32 @@ def holdout_indices(n: int, cfg: Mapping[str, Any]) -> np.ndarray:
     starts = np.linspace(0, n - max(lengths), blocks + 2)[1:-1].round().astype(np.int64)
     return np.unique(np.concatenate([s + np.arange(m) for s, m in zip(starts, lengths,
                                                                          strict=True)]))
+
+
+def view_distance(a: Pose, b: Sequence[Pose]) -> np.ndarray:
+    """(N,) distance of ``a`` to each of ``b``: camera centre distance (m) plus 1 m per radian
+    between the optical axes (the measure core.pose.refine ranks training views by)."""
+    if len(b) == 0:
+        return np.zeros(0)
+    centers = np.array([p.center for p in b])
+    axes = np.array([p.R[2] for p in b])
+    ang = np.arccos(np.clip(axes @ a.R[2], -1.0, 1.0))
+    return np.asarray(np.linalg.norm(centers - a.center, axis=1) + ang)
+
+
+def gap_indices(poses: Sequence[Pose], hold: np.ndarray, cfg: Mapping[str, Any]) -> np.ndarray:
+    """Training images (indices into ``poses``, ``hold`` not among them) that the fold map
+    also leaves out: those within ``holdout_gap_m`` of a held-out image, nearest first, at
+    most ``max_gap_fraction`` of all (module docstring)."""
+    gap = float(cfg["holdout_gap_m"])
+    rest = np.setdiff1d(np.arange(len(poses)), hold)
+    if gap <= 0 or len(hold) == 0 or len(rest) == 0:
+        return np.zeros(0, np.int64)
+    held = [poses[int(i)] for i in hold]
+    d = np.array([view_distance(poses[int(i)], held).min() for i in rest])
+    cap = int(len(poses) * float(cfg["max_gap_fraction"]))
+    near = np.argsort(d, kind="stable")[:cap]
+    return np.sort(rest[near[d[near] < gap]])
 
 
 def _fold_matcher(ts: TrainingSet, keep: np.ndarray, desc3d: np.ndarray,
@@ -159,7 +200,8 @@ def fold_map(cfg: Mapping[str, Any], hold: np.ndarray, ts: TrainingSet, kp_xyz: 
              desc3d: np.ndarray, final: DescriptorMatcher,
              views: Sequence[tuple[np.ndarray, np.ndarray]], view_poses: Sequence[Pose],
              par: Parallel | None = None) -> Map:
-    """An in-memory map of the training images minus ``hold`` (indices into them)."""
+    """An in-memory map of the training images minus ``hold`` (indices into them: the
+    held-out images and the gap around them)."""
     keep = ~np.isin(ts.pos_image, hold)
     matcher = _fold_matcher(ts, keep, desc3d, final, cfg["matcher"],
                             int(cfg["calibrate"]["fit_max_samples"]), par)
@@ -327,8 +369,10 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
     if len(hold) == 0:
         raise InvalidInputError(f"{len(train)} training images are too few to hold out "
                                 f"{ccfg['min_holdout']} for the calibration")
+    gap = gap_indices([im.cam_from_world for im in train], hold, ccfg)
     say("calibration: fold matcher", 0.0)
-    fm = fold_map(cfg, hold, ts, kp_xyz, desc3d, final, views, view_poses, par)
+    fm = fold_map(cfg, np.union1d(hold, gap), ts, kp_xyz, desc3d, final, views, view_poses,
+                  par)
     todo = list(samples(train, hold, ccfg))
     overrides = {"localize": {"min_confidence": 0.0},
                  "pose": {"min_inliers": int(ccfg["min_inliers"])}}
@@ -357,7 +401,8 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                 for name in dict.fromkeys(kinds)}
     cal = fit_calibration(qualities, g, np.array(pos_err), np.array(rot_err),
                           float(ccfg["regularization"]), float(ccfg["max_false_success"]),
-                          {"held_out_training_images": len(hold), "samples": per_kind})
+                          {"held_out_training_images": len(hold),
+                           "gap_training_images": len(gap), "samples": per_kind})
     # every sample's evidence and outcome, for inspection and reliability plots
     records = [{"kind": kind, "good": bool(gd), "position_error_m": _num(pe),
                 "rotation_error_deg": _num(re_),

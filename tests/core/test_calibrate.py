@@ -13,6 +13,7 @@ from core.calibrate import (
     DEFAULT_CONFIG,
     check_config,
     degrade,
+    gap_indices,
     holdout_indices,
     occlude,
     samples,
@@ -50,6 +51,36 @@ def test_holdout_runs_are_consecutive_and_evenly_spread():
     assert [len(r) for r in runs] == [10, 10, 10]
     assert all(np.all(np.diff(r) == 1) for r in runs)
     assert len(holdout_indices(7, cfg)) == 0  # too few to hold out 4
+
+
+def _line(n: int, turn_deg: float = 0.0) -> list[Pose]:
+    """Cameras 0.1 m apart along x, all looking along +z, image 5 turned ``turn_deg`` about y."""
+    out = []
+    for i in range(n):
+        a = np.radians(turn_deg if i == 5 else 0.0)
+        R = np.array([[np.cos(a), 0, -np.sin(a)], [0, 1, 0], [np.sin(a), 0, np.cos(a)]])
+        out.append(Pose(R, -R @ np.array([0.1 * i, 0.0, 0.0])))
+    return out
+
+
+def test_gap_leaves_out_the_views_near_the_held_out_ones():
+    poses = _line(20)
+    hold = np.array([9, 10])
+    cfg = DEFAULT_CONFIG | {"holdout_gap_m": 0.25, "max_gap_fraction": 0.5}
+    # 0.1 and 0.2 m from a held-out centre (same axis): in the gap; 0.3 m: not
+    assert gap_indices(poses, hold, cfg).tolist() == [7, 8, 11, 12]
+    assert len(gap_indices(poses, hold, cfg | {"holdout_gap_m": 0.0})) == 0
+    # the cap keeps the nearest: 20 * 0.1 = 2 images
+    assert gap_indices(poses, hold, cfg | {"max_gap_fraction": 0.1}).tolist() == [8, 11]
+
+
+def test_gap_counts_the_angle_between_optical_axes():
+    poses = _line(20, turn_deg=45.0)  # image 5: 0.1 m from held-out 4 but turned 0.79 rad
+    cfg = DEFAULT_CONFIG | {"holdout_gap_m": 0.25, "max_gap_fraction": 0.5}
+    assert gap_indices(poses, np.array([4]), cfg).tolist() == [2, 3, 6]  # not 5
+    assert gap_indices(poses, np.array([4]), cfg | {"holdout_gap_m": 1.0,
+                                                   "max_gap_fraction": 0.9}).tolist() == [
+        0, 1, 2, 3, 5, 6, 7, 8, 9, 10, 11, 12, 13]
 
 
 def test_degraded_copy_is_blurred_and_darker_but_the_same_view():
@@ -104,6 +135,8 @@ def test_new_kinds_leave_the_crops_and_shuffles_as_before(train: list[SceneImage
     {"occlude_fraction": [0.5, 1.0]}, {"occlude_fraction": "half"},
     {"degrade_blur_px": [True, 2.0]}, {"crop_fraction": [0.01, 0.5]},
     {"occluded_per_image": -1}, {"degraded_per_image": 1.5}, {"crops_per_image": True},
+    {"holdout_gap_m": -0.1}, {"holdout_gap_m": float("inf")}, {"holdout_gap_m": True},
+    {"max_gap_fraction": 1.0}, {"max_gap_fraction": "0.3"},
 ])
 def test_unusable_options_are_refused(bad: dict[str, object]):
     with pytest.raises(InvalidInputError):
