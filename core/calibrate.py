@@ -73,7 +73,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "holdout_blocks": 3,       # the held-out images form this many runs of consecutive images
     # training views nearer a held-out image than this (centre distance in m + 1 m per radian
     # between optical axes) are left out of the fold map too (not localized): a query is
-    # rarely taken where a training image was (0 = off; at most max_gap_fraction of the views)
+    # rarely taken where a training image was (0 = off; at most max_gap_fraction of the views).
+    # Off: at 0.3 the fold map is so much weaker that the threshold refuses correct queries
+    # (README, Trust)
     "holdout_gap_m": 0.0,
     "max_gap_fraction": 0.3,   # share of the training images the gap may leave out, at most
     "fit_max_samples": 200_000,  # rows of the fold matcher's fit
