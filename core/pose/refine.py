@@ -76,7 +76,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "view_offsets": False,   # solve the pose with one 2D offset per training view (zero-sum)
     # > 0: the final solve also fits the learned matches within their threshold of the
     # RANSAC pose (no view offset: they come from the cloud, not from a training pose), each
-    # weighted this much against a guided match (0 = the guided matches alone)
+    # weighted this much against a guided match (0 = the guided matches alone; measured:
+    # helps the validation split and synthetic rooms, hurts the 7-Scenes dev split: README)
     "learned_weight": 0.0,
     "seed": 0,
 }
