@@ -19,7 +19,8 @@ bench/outofmap_sources.py that is not the scene's (7-Scenes frames are left out 
 whose images are 7-Scenes frames: pass ``--exclude``). Correct = within 10 cm and 5 deg of the
 scene's pose. Reported per map: its success threshold and the features its model kept; for
 queries and crops, successes, correct among successes, ECE (10 bins) and the 1-sigma coverage
-of the position sigma; the out-of-map false successes.
+of the position and rotation sigmas against the dataset's poses and every other reference the
+images carry (e.g. ``map_icp``); the out-of-map false successes.
 """
 
 from __future__ import annotations
@@ -48,13 +49,17 @@ from core.metrics import expected_calibration_error, pose_errors
 SHARED = ("matcher.npz", "candidates.npz", "lifted.npz")
 
 
-def _evidence(m: Any, img: np.ndarray, cam: Any, gt: Any) -> dict[str, Any]:
+def _evidence(m: Any, img: np.ndarray, cam: Any, gt: Any,
+              others: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ungated result's evidence and errors against ``gt`` (the dataset's pose) and
+    against each of ``others`` (further reference poses by name, e.g. ``map_icp``)."""
     res, _ = localize_ungated(m, img, cam, None)  # the pose even where the gate refuses it
     q = res.quality if res.success else None
-    pe, re_ = (pose_errors(gt, res.cam_from_world if res.success else None)
-               if gt is not None else (math.inf, math.inf))
+    pose = res.cam_from_world if res.success else None
+    pe, re_ = pose_errors(gt, pose) if gt is not None else (math.inf, math.inf)
+    by_ref = {name: pose_errors(ref, pose) for name, ref in (others or {}).items()}
     return {"quality": q, "position_error_m": pe, "rotation_error_deg": re_,
-            "correct": bool(pe <= 0.10 and re_ <= 5.0)}
+            "correct": bool(pe <= 0.10 and re_ <= 5.0), "by_reference": by_ref}
 
 
 def collect(map_dir: str, a: argparse.Namespace) -> dict[str, list[dict[str, Any]]]:
@@ -66,7 +71,9 @@ def collect(map_dir: str, a: argparse.Namespace) -> dict[str, list[dict[str, Any
     for im in images:
         img = load_image(im.path)
         gt = truth_pose(im, "dataset", scene.origin)
-        out["query"].append({"name": im.file} | _evidence(m, img, im.camera, gt))
+        others = {name: truth_pose(im, name, scene.origin) for name in sorted(im.references)
+                  if name != "dataset"}
+        out["query"].append({"name": im.file} | _evidence(m, img, im.camera, gt, others))
         for _ in range(a.crops):
             c_img, c_cam = crop_view(img, im.camera, rng, (0.3, 0.6))
             out["crop"].append({"name": im.file} | _evidence(m, c_img, c_cam, gt))
@@ -82,18 +89,36 @@ def score(cal: Calibration, recs: list[dict[str, Any]], in_map: bool) -> dict[st
     conf = np.array([cal.probability(q) if q is not None else 0.0 for q in qs])
     succ = conf >= cal.success_threshold
     res: dict[str, Any] = {"images": len(recs), "successes": int(succ.sum())}
+    if not recs:  # e.g. --crops 0
+        return res
     if not in_map:
         res["max_confidence"] = float(conf.max()) if len(conf) else None
         return res
     corr = np.array([r["correct"] for r in recs])
-    sig = np.array([cal.sigmas(q)[0] if q is not None else math.nan for q in qs])
+    sig = np.array([cal.sigmas(q) if q is not None else (math.nan, math.nan) for q in qs]
+                   ).reshape(-1, 2)
     err = np.array([r["position_error_m"] for r in recs])
+
+    def cover(e: np.ndarray, s: np.ndarray) -> float | None:
+        return float(np.mean(e[succ] <= s[succ])) if succ.any() else None
+
+    # 1-sigma coverage of position and rotation against every reference the images carry
+    refs = sorted({k for r in recs for k in r.get("by_reference", {})})
+    coverage = {"dataset": {"position": cover(err, sig[:, 0]),
+                            "rotation": cover(np.array([r["rotation_error_deg"] for r in recs]),
+                                              sig[:, 1])}}
+    for name in refs:
+        e = np.array([r["by_reference"].get(name, (math.inf, math.inf)) for r in recs])
+        coverage[name] = {"position": cover(e[:, 0], sig[:, 0]),
+                          "rotation": cover(e[:, 1], sig[:, 1])}
     res |= {"correct_among_successes": int((succ & corr).sum()),
             "ece": _num(float(expected_calibration_error(conf, corr))),
-            "position_sigma_coverage": float(np.mean(err[succ] <= sig[succ]))
-            if succ.any() else None,
-            "median_position_sigma_m": float(np.median(sig[succ])) if succ.any() else None,
-            "confidences": conf.round(4).tolist()}
+            "position_sigma_coverage": coverage["dataset"]["position"],
+            "sigma_coverage_by_reference": coverage,
+            "median_position_sigma_m": float(np.median(sig[succ, 0])) if succ.any() else None,
+            "confidences": conf.round(4).tolist(),
+            "position_sigmas_m": [_num(float(v)) for v in sig[:, 0]],
+            "rotation_sigmas_deg": [_num(float(v)) for v in sig[:, 1]]}
     return res
 
 
@@ -129,16 +154,22 @@ def main() -> int:
                    "query": score(cal, ev["query"], True), "crop": score(cal, ev["crop"], True),
                    "out_of_map": score(cal, ev["out"], False)}
         q, c, o = maps[d]["query"], maps[d]["crop"], maps[d]["out_of_map"]
+        cov = {k: (v["position"], v["rotation"])
+               for k, v in q["sigma_coverage_by_reference"].items()}
         print(f"{d}: threshold {cal.success_threshold:.3f}; queries {q['successes']}/"
               f"{q['images']} succeed, {q['correct_among_successes']} correct, ECE "
-              f"{q['ece']}, sigma coverage {q['position_sigma_coverage']}; crops "
-              f"{c['successes']}/{c['images']}, {c['correct_among_successes']} correct; "
+              f"{q['ece']}, sigma coverage (position, rotation) "
+              f"{cov}; crops "
+              f"{c['successes']}/{c['images']}, {c.get('correct_among_successes', 0)} correct; "
               f"out-of-map {o['successes']}/{o['images']}")
     doc = {"machine": {"platform": platform.platform(), "python": platform.python_version()},
            "scene": a.scene, "split": a.split, "every": a.every, "crops": a.crops,
            "per_source": a.per_source, "seconds": time.perf_counter() - t0, "maps": maps,
            "errors": {k: [{"name": r["name"], "position_error_m": _num(r["position_error_m"]),
-                           "rotation_error_deg": _num(r["rotation_error_deg"])} for r in v]
+                           "rotation_error_deg": _num(r["rotation_error_deg"]),
+                           "by_reference": {n: [_num(e[0]), _num(e[1])]
+                                            for n, e in r["by_reference"].items()}}
+                          for r in v]
                       for k, v in ev.items() if k != "out"}}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(doc, indent=1, default=float))
