@@ -56,7 +56,7 @@ from core.confidence import (
 )
 from core.errors import InvalidInputError
 from core.features.lift import LiftedFeatures
-from core.geometry import Camera, Pose
+from core.geometry import Camera, Pose, view_distance
 from core.io.mapio import Map
 from core.io.scenes import SceneImage, load_image
 from core.matching.candidates import CandidateIndex
@@ -150,17 +150,6 @@ def holdout_indices(n: int, cfg: Mapping[str, Any]) -> np.ndarray:
                                                                          strict=True)]))
 
 
-def view_distance(a: Pose, b: Sequence[Pose]) -> np.ndarray:
-    """(N,) distance of ``a`` to each of ``b``: camera centre distance (m) plus 1 m per radian
-    between the optical axes (the measure core.pose.refine ranks training views by)."""
-    if len(b) == 0:
-        return np.zeros(0)
-    centers = np.array([p.center for p in b])
-    axes = np.array([p.R[2] for p in b])
-    ang = np.arccos(np.clip(axes @ a.R[2], -1.0, 1.0))
-    return np.asarray(np.linalg.norm(centers - a.center, axis=1) + ang)
-
-
 def gap_indices(poses: Sequence[Pose], hold: np.ndarray, cfg: Mapping[str, Any]) -> np.ndarray:
     """Training images (indices into ``poses``, ``hold`` not among them) that the fold map
     also leaves out: those within ``holdout_gap_m`` of a held-out image, nearest first, at
@@ -169,8 +158,11 @@ def gap_indices(poses: Sequence[Pose], hold: np.ndarray, cfg: Mapping[str, Any])
     rest = np.setdiff1d(np.arange(len(poses)), hold)
     if gap <= 0 or len(hold) == 0 or len(rest) == 0:
         return np.zeros(0, np.int64)
-    held = [poses[int(i)] for i in hold]
-    d = np.array([view_distance(poses[int(i)], held).min() for i in rest])
+    centers = np.array([p.center for p in poses])
+    axes = np.array([p.R[2] for p in poses])
+    # nearest held-out image of each other one (the measure core.pose.refine ranks views by)
+    d = np.min([view_distance(poses[int(h)], centers[rest], axes[rest])[0] for h in hold],
+               axis=0)
     cap = int(len(poses) * float(cfg["max_gap_fraction"]))
     near = np.argsort(d, kind="stable")[:cap]
     return np.sort(rest[near[d[near] < gap]])

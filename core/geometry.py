@@ -156,6 +156,15 @@ class Pose:
         return Pose(R, -R @ self.center)
 
 
+def view_distance(pose: Pose, centers: np.ndarray, axes: np.ndarray,
+                  angle_weight_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """How far the camera of ``pose`` is from cameras with ``centers`` (N, 3) m and unit optical
+    ``axes`` (N, 3), world frame: (distance (N,) = centre distance in m + ``angle_weight_m`` m
+    per radian between the optical axes, that angle (N,) rad)."""
+    ang = np.arccos(np.clip(axes @ pose.R[2], -1.0, 1.0))
+    return np.linalg.norm(centers - pose.center, axis=1) + angle_weight_m * ang, ang
+
+
 def to_camera(R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
     """World points X (N, 3) m -> camera points (N, 3) m: ``R X + t`` row-wise, R (3, 3), t (3,)."""
     return np.asarray(X) @ R.T + t

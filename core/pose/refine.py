@@ -49,7 +49,7 @@ from scipy.spatial import cKDTree
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.features.lift import LiftedFeatures
-from core.geometry import Camera, Pose, project_points
+from core.geometry import Camera, Pose, project_points, view_distance
 from core.pose.estimate import (
     from_poselib,
     poselib_camera,
@@ -128,9 +128,8 @@ def nearest_views(lifted: LiftedFeatures, pose: Pose, cfg: Mapping[str, Any]) ->
     """Indices of the training views nearest ``pose`` (see the module docstring)."""
     if len(lifted.view_center) == 0:
         return np.zeros(0, np.int64)
-    cos = np.clip(lifted.view_axis @ pose.R[2], -1.0, 1.0)
-    ang = np.arccos(cos)
-    d = np.linalg.norm(lifted.view_center - pose.center, axis=1) + cfg["angle_weight_m"] * ang
+    d, ang = view_distance(pose, lifted.view_center, lifted.view_axis,
+                           float(cfg["angle_weight_m"]))
     ok = np.flatnonzero(ang <= math.radians(float(cfg["max_view_angle_deg"])))
     return ok[np.argsort(d[ok], kind="stable")[: int(cfg["views"])]]
 
@@ -336,6 +335,7 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
     if float(cfg["learned_threshold_px"]) > 0:
         lthr = float(cfg["learned_threshold_px"])
     thr = float(cfg["threshold_px"])
+    lw = float(cfg["learned_weight"])
     pose = coarse
     uv = X = np.zeros((0, 2))
     li = np.zeros(0, np.int64)
@@ -349,19 +349,18 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
         if found is None:
             break
         pose = found
-        lw = float(cfg["learned_weight"])
         if cfg["view_offsets"] or lw > 0:
             p, _, front = project_points(camera, pose.transform(X))
             near = front & (np.sum((p - uv) ** 2, axis=1) < (3 * thr) ** 2)
-            anchor = None
-            if lw > 0 and len(l2):
-                pl, _, fl = project_points(camera, pose.transform(l3))
-                inl = fl & (np.sum((pl - l2) ** 2, axis=1) < lthr * lthr)
-                anchor = (l2[inl], l3[inl], lw, lthr / 2)
-            # without view offsets, one view for all: the zero-sum gauge pins its offset at 0
-            view_of = (lifted.image[li][near] if cfg["view_offsets"]
-                       else np.zeros(int(near.sum()), np.int64))
             if near.sum() >= int(cfg["min_inliers"]):
+                anchor = None
+                if lw > 0 and len(l2):
+                    pl, _, fl = project_points(camera, pose.transform(l3))
+                    inl = fl & (np.sum((pl - l2) ** 2, axis=1) < lthr * lthr)
+                    anchor = (l2[inl], l3[inl], lw, lthr / 2)
+                # without view offsets, one view for all: the zero-sum gauge pins it at 0
+                view_of = (lifted.image[li][near] if cfg["view_offsets"]
+                           else np.zeros(int(near.sum()), np.int64))
                 pose, _, _ = solve_view_offsets(uv[near], X[near], view_of, camera, pose,
                                                 thr / 2, anchor=anchor)
     nan = float("nan")
