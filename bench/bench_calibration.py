@@ -89,28 +89,22 @@ def score(cal: Calibration, recs: list[dict[str, Any]], in_map: bool) -> dict[st
     conf = np.array([cal.probability(q) if q is not None else 0.0 for q in qs])
     succ = conf >= cal.success_threshold
     res: dict[str, Any] = {"images": len(recs), "successes": int(succ.sum())}
-    if not recs:  # e.g. --crops 0
-        return res
     if not in_map:
         res["max_confidence"] = float(conf.max()) if len(conf) else None
+        return res
+    if not recs:  # e.g. --crops 0
         return res
     corr = np.array([r["correct"] for r in recs])
     sig = np.array([cal.sigmas(q) if q is not None else (math.nan, math.nan) for q in qs]
                    ).reshape(-1, 2)
-    err = np.array([r["position_error_m"] for r in recs])
-
-    def cover(e: np.ndarray, s: np.ndarray) -> float | None:
-        return float(np.mean(e[succ] <= s[succ])) if succ.any() else None
-
-    # 1-sigma coverage of position and rotation against every reference the images carry
-    refs = sorted({k for r in recs for k in r.get("by_reference", {})})
-    coverage = {"dataset": {"position": cover(err, sig[:, 0]),
-                            "rotation": cover(np.array([r["rotation_error_deg"] for r in recs]),
-                                              sig[:, 1])}}
-    for name in refs:
-        e = np.array([r["by_reference"].get(name, (math.inf, math.inf)) for r in recs])
-        coverage[name] = {"position": cover(e[:, 0], sig[:, 0]),
-                          "rotation": cover(e[:, 1], sig[:, 1])}
+    # (position, rotation) errors (N, 2) against the dataset's poses and every other reference
+    errs = {"dataset": np.array([(r["position_error_m"], r["rotation_error_deg"]) for r in recs])}
+    for name in sorted({k for r in recs for k in r.get("by_reference", {})}):
+        errs[name] = np.array([r["by_reference"].get(name, (math.inf, math.inf)) for r in recs])
+    # 1-sigma coverage among the successes, per reference
+    coverage = {name: {kind: float(np.mean(e[succ, j] <= sig[succ, j])) if succ.any() else None
+                       for j, kind in enumerate(("position", "rotation"))}
+                for name, e in errs.items()}
     res |= {"correct_among_successes": int((succ & corr).sum()),
             "ece": _num(float(expected_calibration_error(conf, corr))),
             "position_sigma_coverage": coverage["dataset"]["position"],
@@ -158,8 +152,7 @@ def main() -> int:
                for k, v in q["sigma_coverage_by_reference"].items()}
         print(f"{d}: threshold {cal.success_threshold:.3f}; queries {q['successes']}/"
               f"{q['images']} succeed, {q['correct_among_successes']} correct, ECE "
-              f"{q['ece']}, sigma coverage (position, rotation) "
-              f"{cov}; crops "
+              f"{q['ece']}, sigma coverage (position, rotation) {cov}; crops "
               f"{c['successes']}/{c['images']}, {c.get('correct_among_successes', 0)} correct; "
               f"out-of-map {o['successes']}/{o['images']}")
     doc = {"machine": {"platform": platform.platform(), "python": platform.python_version()},
