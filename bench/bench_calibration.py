@@ -20,7 +20,9 @@ whose images are 7-Scenes frames: pass ``--exclude``). Correct = within 10 cm an
 scene's pose. Reported per map: its success threshold and the features its model kept; for
 queries and crops, successes, correct among successes, ECE (10 bins) and the 1-sigma coverage
 of the position and rotation sigmas against the dataset's poses and every other reference the
-images carry (e.g. ``map_icp``); the out-of-map false successes.
+images carry (e.g. ``map_icp``), with the factor the sigmas would need for 68 % coverage and
+their rank correlation with the errors (a factor far from 1 at a correlation near 0: errors
+dominated by a bias no per-query evidence shows); the out-of-map false successes.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import numpy as np
 from bench_outofmap import choose_sources, localize_ungated
 from common import add_scene_args, scene_images
 from outofmap_sources import SOURCES
+from scipy.stats import spearmanr
 
 from core.calibrate import crop_view
 from core.confidence import Calibration, PoseQuality
@@ -105,15 +108,33 @@ def score(cal: Calibration, recs: list[dict[str, Any]], in_map: bool) -> dict[st
     coverage = {name: {kind: float(np.mean(e[succ, j] <= sig[succ, j])) if succ.any() else None
                        for j, kind in enumerate(("position", "rotation"))}
                 for name, e in errs.items()}
+    # what would fix a miss: the factor the sigmas need for 68 % coverage, and whether they
+    # rank the errors at all (Spearman; ~0 when the errors are a bias the sigma cannot see)
+    diagnosis = {name: {kind: _sigma_diagnosis(e[succ, j], sig[succ, j])
+                        for j, kind in enumerate(("position", "rotation"))}
+                 for name, e in errs.items()}
     res |= {"correct_among_successes": int((succ & corr).sum()),
             "ece": _num(float(expected_calibration_error(conf, corr))),
             "position_sigma_coverage": coverage["dataset"]["position"],
             "sigma_coverage_by_reference": coverage,
+            "sigma_diagnosis_by_reference": diagnosis,
             "median_position_sigma_m": float(np.median(sig[succ, 0])) if succ.any() else None,
             "confidences": conf.round(4).tolist(),
             "position_sigmas_m": [_num(float(v)) for v in sig[:, 0]],
             "rotation_sigmas_deg": [_num(float(v)) for v in sig[:, 1]]}
     return res
+
+
+def _sigma_diagnosis(err: np.ndarray, sig: np.ndarray) -> dict[str, float | None]:
+    """``factor_for_68``: what the sigmas (N,) must be multiplied by for 68 % of the errors
+    (N,) to lie within 1 sigma; ``spearman``: rank correlation of sigma and error (None with
+    fewer than 3 finite pairs)."""
+    ok = np.isfinite(err) & np.isfinite(sig) & (sig > 0)
+    if ok.sum() < 3:
+        return {"factor_for_68": None, "spearman": None}
+    rho = spearmanr(sig[ok], err[ok])[0]
+    return {"factor_for_68": float(np.quantile(err[ok] / sig[ok], 0.68)),
+            "spearman": _num(float(rho))}
 
 
 def _num(v: float) -> float | None:
@@ -150,9 +171,12 @@ def main() -> int:
         q, c, o = maps[d]["query"], maps[d]["crop"], maps[d]["out_of_map"]
         cov = {k: (v["position"], v["rotation"])
                for k, v in q["sigma_coverage_by_reference"].items()}
+        fac = {k: (v["position"]["factor_for_68"], v["rotation"]["factor_for_68"])
+               for k, v in q["sigma_diagnosis_by_reference"].items()}
         print(f"{d}: threshold {cal.success_threshold:.3f}; queries {q['successes']}/"
               f"{q['images']} succeed, {q['correct_among_successes']} correct, ECE "
-              f"{q['ece']}, sigma coverage (position, rotation) {cov}; crops "
+              f"{q['ece']}, sigma coverage (position, rotation) {cov}, factor for 68 % "
+              f"{fac}; crops "
               f"{c['successes']}/{c['images']}, {c.get('correct_among_successes', 0)} correct; "
               f"out-of-map {o['successes']}/{o['images']}")
     doc = {"machine": {"platform": platform.platform(), "python": platform.python_version()},
