@@ -43,7 +43,7 @@ from outofmap_sources import SOURCES
 from scipy.stats import spearmanr
 
 from core.calibrate import crop_view
-from core.confidence import Calibration, PoseQuality
+from core.confidence import COVERAGE_QUANTILE, Calibration, PoseQuality
 from core.evaluate import truth_pose
 from core.io.mapio import load_map
 from core.io.scenes import load_image
@@ -133,7 +133,8 @@ def _sigma_diagnosis(err: np.ndarray, sig: np.ndarray) -> dict[str, float | None
     if ok.sum() < 3:
         return {"factor_for_68": None, "spearman": None}
     rho = spearmanr(sig[ok], err[ok])[0]
-    return {"factor_for_68": float(np.quantile(err[ok] / sig[ok], 0.68)),
+    # the coverage the map's sigma fit aims at (core.confidence.fit_sigma)
+    return {"factor_for_68": float(np.quantile(err[ok] / sig[ok], COVERAGE_QUANTILE)),
             "spearman": _num(float(rho))}
 
 
