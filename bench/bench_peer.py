@@ -19,6 +19,13 @@ the references; its training side is unchanged.
 
 Prints a table per reference (median position / rotation, P25 / P75 / P90 position, within
 2 / 5 / 10 cm at 5 deg, localized) and writes JSON with per-query errors.
+
+With the peer, each scanloc variant is also compared with it query by query
+(``versus_peer`` in the JSON, one line per variant): the difference of the medians (scanloc
+minus peer; each query's scanloc error is its median over the seeds) with a 95 % interval
+from a paired bootstrap over the queries, and on how many queries scanloc is the nearer.
+28 queries leave intervals of about a centimetre and a few tenths of a degree on 7-Scenes:
+a difference inside its interval is not a finding.
 """
 
 from __future__ import annotations
@@ -57,6 +64,52 @@ def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
     for cm in (2, 5, 10):
         out[f"within_{cm}cm_5deg"] = float(np.mean((pos <= cm / 100) & (rot <= 5.0)))
     return out
+
+
+def paired_versus(a_pos: np.ndarray, a_rot: np.ndarray, b_pos: np.ndarray, b_rot: np.ndarray,
+                  n_boot: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Method a against method b on the same N queries (errors (N,) m and deg, inf where not
+    localized): median(a) - median(b) for position (cm) and rotation (deg), each with a 95 %
+    interval from ``n_boot`` paired bootstrap resamples of the queries (infinite at an end
+    where more than 2.5 % of the resamples have an unlocalized median), and the share of
+    queries where a's error is the smaller (a tie counts half; both unlocalized: a tie)."""
+    a_pos, a_rot, b_pos, b_rot = (np.asarray(v, float) for v in (a_pos, a_rot, b_pos, b_rot))
+    n = len(a_pos)
+    if n == 0 or not (len(a_rot) == len(b_pos) == len(b_rot) == n):
+        raise ValueError("paired_versus needs the same non-empty set of queries for a and b")
+    idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
+    out: dict[str, float] = {"queries": n}
+    for name, a, b, unit in (("position", a_pos, b_pos, 100.0), ("rotation", a_rot, b_rot, 1.0)):
+        def med(v: np.ndarray, axis: int | None = None) -> np.ndarray:
+            return np.asarray(np.percentile(v, 50, axis=axis, method="inverted_cdf"))
+
+        diff = (med(a) - med(b)) * unit
+        with np.errstate(invalid="ignore"):  # inf - inf: both medians unlocalized
+            boot = (med(a[idx], axis=1) - med(b[idx], axis=1)) * unit
+        # a resample whose median is unlocalized gives +-inf: an end of the interval is
+        # infinite only when more than 2.5 % of the resamples are
+        boot = boot[~np.isnan(boot)]
+        lo, hi = (np.percentile(boot, [2.5, 97.5], method="inverted_cdf") if len(boot)
+                  else (math.nan, math.nan))
+        key = "cm" if name == "position" else "deg"
+        out[f"median_{name}_diff_{key}"] = float(diff)
+        out[f"median_{name}_diff_{key}_lo"] = float(lo)
+        out[f"median_{name}_diff_{key}_hi"] = float(hi)
+        same = (a == b) | (np.isinf(a) & np.isinf(b))
+        out[f"{name}_share_better"] = float(np.mean(np.where(same, 0.5, a < b)))
+    return out
+
+
+def format_versus(v: dict[str, float]) -> str:
+    """One line of ``paired_versus``'s figures."""
+    def part(key: str, unit: str, digits: int) -> str:
+        lo, hi = v[f"{key}_lo"], v[f"{key}_hi"]
+        return f"{v[key]:+.{digits}f} {unit} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
+
+    return (f"medians {part('median_position_diff_cm', 'cm', 2)}, "
+            f"{part('median_rotation_diff_deg', 'deg', 3)} (95 % paired bootstrap); nearer on "
+            f"{100 * v['position_share_better']:.0f} % / {100 * v['rotation_share_better']:.0f} %"
+            " of the queries (position / rotation)")
 
 
 def run_peer(peer: Path, scene: str, every: int, reference: str = "dataset",
@@ -148,6 +201,7 @@ def main() -> int:
     rows: dict[str, list[tuple[str, dict]]] = {r: [] for r in refs}
     for name, ov in variants.items():
         per_seed: dict[str, list[dict]] = {r: [] for r in refs}
+        seed_errs: dict[str, list[np.ndarray]] = {r: [] for r in refs}  # (N, 2) per seed
         queries = []
         for s in range(a.seeds):
             over = {**ov, "pose": {**ov.get("pose", {}), "seed": s}}
@@ -167,11 +221,15 @@ def main() -> int:
                                     "latency_ms": lat[-1], "timings_ms": r.timings_ms})
             for ref in refs:
                 e = np.array(errs[ref])
+                seed_errs[ref].append(e)
                 sm = summary(e[:, 0], e[:, 1])
                 sm["latency_p50_ms"] = float(np.percentile(lat, 50))
                 sm["latency_p95_ms"] = float(np.percentile(lat, 95))
                 per_seed[ref].append(sm)
-        entry: dict = {"overrides": ov, "queries": queries, "summary": {}, "per_seed": per_seed}
+        entry: dict = {"overrides": ov, "queries": queries, "summary": {}, "per_seed": per_seed,
+                       # each query's median error over the seeds (m, deg; inf: not localized)
+                       "query_median_errors": {r: np.median(np.stack(seed_errs[r]), axis=0)
+                                               .tolist() for r in refs}}
         for ref in refs:
             mean = {k: float(np.mean([p[k] for p in per_seed[ref]])) for k in per_seed[ref][0]}
             entry["summary"][ref] = mean
@@ -193,10 +251,16 @@ def main() -> int:
             entry["summary"][ref] = sm
             entry["queries"][ref] = list(by_file.values())
             rows[ref].append(("peer", sm))
+            for name in variants:
+                e = np.array(res["methods"][f"scanloc-{name}"]["query_median_errors"][ref])
+                res.setdefault("versus_peer", {}).setdefault(ref, {})[f"scanloc-{name}"] = \
+                    paired_versus(e[:, 0], e[:, 1], pos, rot)
         res["methods"]["peer"] = entry
     for ref in refs:
         print_table(f"against the {ref} poses ({len(images)} queries, scanloc over "
                     f"{a.seeds} seeds)", rows[ref])
+        for name, v in res.get("versus_peer", {}).get(ref, {}).items():
+            print(f"  {name} - peer: {format_versus(v)}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(res, indent=1, default=float))
     return 0
