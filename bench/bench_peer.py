@@ -79,10 +79,11 @@ def paired_versus(a_pos: np.ndarray, a_rot: np.ndarray, b_pos: np.ndarray, b_rot
         raise ValueError("paired_versus needs the same non-empty set of queries for a and b")
     idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
     out: dict[str, float] = {"queries": n}
-    for name, a, b, unit in (("position", a_pos, b_pos, 100.0), ("rotation", a_rot, b_rot, 1.0)):
-        def med(v: np.ndarray, axis: int | None = None) -> np.ndarray:
-            return np.asarray(np.percentile(v, 50, axis=axis, method="inverted_cdf"))
+    def med(v: np.ndarray, axis: int | None = None) -> np.ndarray:
+        # an observed value, as summary()'s medians (inf when half are unlocalized)
+        return np.asarray(np.percentile(v, 50, axis=axis, method="inverted_cdf"))
 
+    for name, a, b, unit in (("position", a_pos, b_pos, 100.0), ("rotation", a_rot, b_rot, 1.0)):
         diff = (med(a) - med(b)) * unit
         with np.errstate(invalid="ignore"):  # inf - inf: both medians unlocalized
             boot = (med(a[idx], axis=1) - med(b[idx], axis=1)) * unit
