@@ -52,10 +52,16 @@ from core.metrics import pose_errors
 DEFAULT_VARIANTS = {"refine": {}, "norefine": {"refine": {"enabled": False}}}
 
 
+def observed_percentile(v: np.ndarray, q: float, axis: int | None = None) -> np.ndarray:
+    """The ``q``-th percentile of ``v`` as an observed value ('inverted_cdf': inf when that
+    share of the queries is unlocalized), along ``axis``."""
+    return np.asarray(np.percentile(v, q, axis=axis, method="inverted_cdf"))
+
+
 def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
-    """Percentiles are observed values ('inverted_cdf'; inf for an unlocalized query)."""
+    """Percentiles are observed values (``observed_percentile``)."""
     def pct(v: np.ndarray, q: float) -> float:
-        return float(np.percentile(v, q, method="inverted_cdf"))
+        return float(observed_percentile(v, q))
 
     out = {"queries": len(pos), "localized": float(np.mean(np.isfinite(pos))),
            "median_position_cm": pct(pos, 50) * 100, "median_rotation_deg": pct(rot, 50)}
@@ -79,14 +85,12 @@ def paired_versus(a_pos: np.ndarray, a_rot: np.ndarray, b_pos: np.ndarray, b_rot
         raise ValueError("paired_versus needs the same non-empty set of queries for a and b")
     idx = np.random.default_rng(seed).integers(0, n, size=(n_boot, n))
     out: dict[str, float] = {"queries": n}
-    def med(v: np.ndarray, axis: int | None = None) -> np.ndarray:
-        # an observed value, as summary()'s medians (inf when half are unlocalized)
-        return np.asarray(np.percentile(v, 50, axis=axis, method="inverted_cdf"))
-
     for name, a, b, unit in (("position", a_pos, b_pos, 100.0), ("rotation", a_rot, b_rot, 1.0)):
-        diff = (med(a) - med(b)) * unit
+        # medians as summary() takes them
+        diff = (observed_percentile(a, 50) - observed_percentile(b, 50)) * unit
         with np.errstate(invalid="ignore"):  # inf - inf: both medians unlocalized
-            boot = (med(a[idx], axis=1) - med(b[idx], axis=1)) * unit
+            boot = (observed_percentile(a[idx], 50, axis=1)
+                    - observed_percentile(b[idx], 50, axis=1)) * unit
         # a resample whose median is unlocalized gives +-inf: an end of the interval is
         # infinite only when more than 2.5 % of the resamples are
         boot = boot[~np.isnan(boot)]
