@@ -100,8 +100,8 @@ def paired_versus(a_pos: np.ndarray, a_rot: np.ndarray, b_pos: np.ndarray, b_rot
         out[f"median_{name}_diff_{key}"] = float(diff)
         out[f"median_{name}_diff_{key}_lo"] = float(lo)
         out[f"median_{name}_diff_{key}_hi"] = float(hi)
-        same = (a == b) | (np.isinf(a) & np.isinf(b))
-        out[f"{name}_share_better"] = float(np.mean(np.where(same, 0.5, a < b)))
+        # equal errors tie (both unlocalized too: inf == inf)
+        out[f"{name}_share_better"] = float(np.mean(np.where(a == b, 0.5, a < b)))
     return out
 
 
