@@ -19,7 +19,7 @@ COPY pyproject.toml README.md requirements.lock ./
 RUN pip install -r requirements.lock
 COPY core ./core
 COPY app ./app
-RUN pip install --no-deps . && python -c "import open3d, app.main, app.server, core.mapbuild"
+RUN pip install --no-deps . && python -c "import open3d, app.main, app.server, core.build.mapbuild"
 
 COPY scripts/docker-entrypoint.sh /usr/local/bin/scanloc-entrypoint
 

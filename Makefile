@@ -7,7 +7,7 @@ DEMO_SCENE := models/.demo-scene
 DEMO_MAP := models/demo
 PORT ?= 8000
 
-.PHONY: setup test lint typecheck serve demo-map bench clean openapi fuzz lock
+.PHONY: setup test test-fast lint typecheck serve demo-map bench clean openapi fuzz lock
 
 setup: $(STAMP)
 
@@ -17,12 +17,17 @@ $(STAMP): pyproject.toml requirements-dev.lock
 
 lint: setup
 	$(BIN)/ruff check core app tests bench client scripts
+	$(BIN)/lint-imports
 
 typecheck: setup
 	$(BIN)/mypy
 
 test: setup lint typecheck
 	$(BIN)/pytest
+
+# the suite without the tests marked slow (map builds, multi-second runs): ~1.5 min on 2 cores
+test-fast: setup
+	$(BIN)/pytest -m "not slow"
 
 demo-map: setup
 	@test -f $(DEMO_MAP)/map.json || ( \

@@ -7,7 +7,6 @@
 - limiter: bounded localization concurrency (503 when the queue is full, 504 past the deadline)
 - imaging: upload checks (format by magic bytes, size, pixels) and decoding
 - archive: safe extraction of uploaded scene archives
-- conventions: OpenCV pose -> ARKit / ARCore camera convention
 - metrics: Prometheus metrics on a per-app registry
 - routes: the endpoints
 """

@@ -1,5 +1,5 @@
 """Map-building jobs: records in SQLite (``models_dir/.jobs.sqlite3``, survive a restart) and
-a background worker that runs ``core.mapbuild.build_map`` one job at a time (by default).
+a background worker that runs ``core.build.mapbuild.build_map`` one job at a time (by default).
 
 A job builds into ``models_dir/<map_id>`` (build_map writes atomically: the old map stays on
 disk until the new one is complete), then loads it and swaps it into the registry. A failed
@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 
 ACTIVE = ("queued", "running")
 INTERRUPTED = "interrupted by restart"
-BuildFn = Callable[..., Any]  # core.mapbuild.build_map's signature
+BuildFn = Callable[..., Any]  # core.build.mapbuild.build_map's signature
 JobState = Literal["queued", "running", "succeeded", "failed"]
 JobSource = Literal["upload", "scene_path"]
 
@@ -153,7 +153,7 @@ class JobStore:
 
 
 def _default_build(*args: Any, **kwargs: Any) -> Any:
-    from core.mapbuild import build_map  # heavy (open3d, sklearn): only when a job runs
+    from core.build.mapbuild import build_map  # heavy (open3d, sklearn): only when a job runs
 
     return build_map(*args, **kwargs)
 

@@ -48,7 +48,7 @@ Errors always have the body `{"error": {"code", "message", "details"}}`. Admin e
 
 def build_state(settings: Settings, metrics: Metrics) -> AppState:
     """Everything the routes need; loads every map (blocking: run it off the event loop)."""
-    from core.localize import localize_image
+    from core.query.localize import localize_image
 
     models = settings.models_dir
     if settings.role == "replica":  # reads models_dir only: it may be a read-only volume

@@ -12,6 +12,8 @@ from typing import Any
 
 from fastapi import FastAPI
 
+from core import __version__
+
 _POSE = {
     "cam_from_world": {"quaternion_wxyz": [0.5, -0.5, 0.5, -0.5],
                        "rotation": [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]],
@@ -96,7 +98,7 @@ _ERRORS_BY_ROUTE: dict[tuple[str, str, int], dict[str, Any]] = {
                                    "(optionally gzip, bzip2 or xz compressed) or zip file"),
 }
 _OK: dict[tuple[str, str, int], Any] = {
-    ("get", "/healthz", 200): {"status": "ok"},
+    ("get", "/healthz", 200): {"status": "ok", "version": __version__},
     ("get", "/readyz", 200): {"status": "ready", "default_map": "demo", "maps_loaded": 2},
     ("post", "/localize", 200): LOCALIZED,
     ("get", "/maps", 200): {"default_map": "demo", "maps": [MAP_INFO], "failed": None},

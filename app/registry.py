@@ -31,7 +31,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 from core.errors import MapNotFoundError
-from core.io.mapio import Map, check_map_id, load_map
+from core.map.mapio import Map, check_map_id, load_map
+from core.query.config import map_config
 
 log = logging.getLogger(__name__)
 
@@ -81,10 +82,18 @@ class Refresh:
     failed: tuple[str, ...] = ()
 
 
+def load_servable(map_dir: Path) -> Map:
+    """``load_map``, and the config its queries will run with checked now (MapFormatError),
+    so that a map no query could use is never served."""
+    m = load_map(map_dir)
+    map_config(m.meta["config"])
+    return m
+
+
 class MapRegistry:
-    def __init__(self, models_dir: Path, loader: Loader = load_map) -> None:
+    def __init__(self, models_dir: Path, loader: Loader | None = None) -> None:
         self.models_dir = Path(models_dir)
-        self._loader = loader
+        self._loader = loader or load_servable
         self._maps: dict[str, Map] = {}
         self._failed: dict[str, str] = {}
         self._lock = threading.Lock()  # the three dictionaries: held for microseconds

@@ -11,7 +11,7 @@ from app.jobs import JobSource, JobState
 Vec3 = list[float]
 Mat = list[list[float]]
 
-# core.io.mapio.MAP_ID_RE (\A...\Z, Python) in JSON Schema's ECMA-262 regex dialect, where `$`
+# core.map.ids.MAP_ID_RE (\A...\Z, Python) in JSON Schema's ECMA-262 regex dialect, where `$`
 # never matches before a final newline; the routes enforce it (400 invalid_input, field map_id)
 MAP_ID_PATTERN = "^[a-z0-9][a-z0-9_-]{0,63}$"
 MAP_ID_TEXT = "map id: [a-z0-9][a-z0-9_-]{0,63} (lower-case letters, digits, - and _)"
@@ -22,57 +22,29 @@ NO_NUL_PATTERN = "^[^\\u0000]*$"
 
 
 def config_schema() -> dict[str, Any]:
-    """JSON Schema of POST /maps ``config``: every stage of core.presets.STAGE_DEFAULTS and its
-    options, nested as there; an unknown key or a non-object where the defaults hold an object
-    is refused (400), and so are localize.min_probability outside [0.5, 1), min_confidence
-    outside [0, 1], a non-positive prior_max_distance_m, cloud.voxel_size or
-    cloud.max_points, a matcher.fine.bins other than two integers in [2, 65,536], and a
-    matcher.search, matcher.halving or matcher.coarse / fine.builder that
-    core.matching.search.check_config refuses. Option values are otherwise not
-    checked when the job is submitted (a job with unusable ones fails)."""
-    from core.localize_config import (
-        CAMERA_BOUNDS,
-        MATCH_SCALES,
-        MATCHER_CUT,
-        MIN_IMAGE_SIDE_BOUNDS,
-    )
-    from core.matching.binnedforest import MAX_BINS
-    from core.matching.search import BUILDERS, SEARCHES
-    from core.presets import STAGE_DEFAULTS
+    """JSON Schema of POST /maps ``config``: every stage of core.build.presets.STAGE_DEFAULTS
+    and its options, nested as there; an unknown key or a non-object where the defaults hold
+    an object is refused (400), and so is every value the stages' own checks refuse at
+    submission (core.build.presets.STAGE_SCHEMAS: the localize, cloud and matcher options,
+    declared beside those checks). Option values are otherwise not checked when the job is
+    submitted (a job with unusable ones fails)."""
+    from core.build.presets import STAGE_DEFAULTS, STAGE_SCHEMAS
 
     def section(defaults: dict[str, Any]) -> dict[str, Any]:
         return {"type": "object", "additionalProperties": False, "properties": {
             k: section(v) if isinstance(v, dict) else {} for k, v in defaults.items()}}
 
+    def merge(into: dict[str, Any], constraints: dict[str, Any]) -> None:
+        for key, value in constraints.items():
+            props = into["properties"]
+            if "properties" in value and key in props and "properties" in props[key]:
+                merge(props[key], value["properties"])
+            else:
+                props[key] = value
+
     schema = section(STAGE_DEFAULTS)
-    # the localize options core.localize_config.check_config refuses at submission
-    schema["properties"]["localize"]["properties"] |= {
-        "min_probability": {"type": "number", "minimum": MATCHER_CUT, "exclusiveMaximum": 1.0},
-        "min_confidence": {"anyOf": [{"type": "number", "minimum": 0.0, "maximum": 1.0},
-                                     {"type": "null"}]},
-        "prior_max_distance_m": {"type": "number", "exclusiveMinimum": 0.0},
-        "match_scale": {"enum": list(MATCH_SCALES)}, "estimate_k1": {"type": "boolean"},
-        "min_image_side": {"type": "integer", "minimum": MIN_IMAGE_SIDE_BOUNDS[0],
-                           "maximum": MIN_IMAGE_SIDE_BOUNDS[1]},
-        **{k: {"type": "number", "minimum": lo, "maximum": hi}
-           for k, (lo, hi) in CAMERA_BOUNDS.items()}}
-    # and the cloud options core.io.clouds.check_config refuses
-    schema["properties"]["cloud"]["properties"] |= {
-        "voxel_size": {"anyOf": [{"type": "number", "exclusiveMinimum": 0.0},
-                                 {"type": "null"}]},
-        "max_points": {"type": "integer", "minimum": 1}}
-    # and the matcher's search options core.matching.search.check_config refuses
-    schema["properties"]["matcher"]["properties"] |= {
-        "search": {"enum": list(SEARCHES)},
-        "halving": {"type": "object", "additionalProperties": False, "properties": {
-            "eta": {"type": "integer", "minimum": 2},
-            "min_rows": {"type": "integer", "minimum": 1}}}}
-    for stage in ("coarse", "fine"):
-        schema["properties"]["matcher"]["properties"][stage]["properties"]["builder"] = {
-            "enum": list(BUILDERS)}
-    schema["properties"]["matcher"]["properties"]["fine"]["properties"]["bins"] = {
-        "type": "array", "minItems": 2, "maxItems": 2,
-        "items": {"type": "integer", "minimum": 2, "maximum": MAX_BINS}}
+    for stage, constraints in STAGE_SCHEMAS.items():
+        merge(schema["properties"][stage], constraints)
     return schema
 
 
@@ -324,6 +296,8 @@ class CreateMapRequest(BaseModel):
 
 class Health(BaseModel):
     status: str
+    version: str = Field(description="the scanloc version serving (as `scanloc --version` "
+                                     "and the OpenAPI info give it)")
 
 
 class Ready(BaseModel):

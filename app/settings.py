@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from core.io.mapio import MAP_ID_RE
+from core.map.ids import MAP_ID_RE
 
 MiB = 1024 * 1024
 

@@ -22,9 +22,9 @@ from app.registry import MapRegistry
 from app.settings import Settings
 
 if TYPE_CHECKING:
-    from core.localize import LocalizationResult
+    from core.query.localize import LocalizationResult
 
-# core.localize.localize_image: (map, image, camera, *, overrides=None, prior=None) -> result
+# core.query.localize.localize_image: (map, image, camera, *, overrides=None, prior=None) -> result
 Localizer = Callable[..., "LocalizationResult"]
 
 

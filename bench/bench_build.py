@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def build_once(scene: str, preset: str, variant: dict[str, Any], out: Path) -> dict[str, Any]:
     """One build in its own process; its report plus the map's checksums."""
-    cmd = [sys.executable, "-m", "core.cli", "build-map", scene, "--out", str(out),
+    cmd = [sys.executable, "-m", "core.cli.main", "build-map", scene, "--out", str(out),
            "--preset", preset, "--work-dir", str(out.parent / f".{out.name}.work"),
            "--jobs", str(variant.get("jobs", 1))]
     if variant.get("scheduler"):

@@ -11,7 +11,7 @@ e.g. rebuilt from one work dir with other ``calibrate`` options or seeds
 (``scanloc build-map SCENE --out OUT --work-dir WORK --config '{"calibrate": {"seed": 1}}'``
 recomputes only that stage). A pose does not depend on the calibration, so every image is
 localized once (with the first map, the confidence gate open) and each map's model and
-success threshold are applied to the same evidence (core.confidence.PoseQuality).
+success threshold are applied to the same evidence (core.pose.confidence.PoseQuality).
 
 Images: the split's queries, ``--crops`` random crops of each (30-60 % of the side: the regime
 where poses go wrong) and, with ``--per-source N``, N images of each out-of-map source of
@@ -42,12 +42,12 @@ from common import add_scene_args, scene_images
 from outofmap_sources import SOURCES
 from scipy.stats import spearmanr
 
-from core.calibrate import crop_view
-from core.confidence import COVERAGE_QUANTILE, Calibration, PoseQuality
-from core.evaluate import truth_pose
-from core.io.mapio import load_map
+from core.build.calibrate import crop_view
+from core.eval.evaluate import truth_pose
 from core.io.scenes import load_image
+from core.map.mapio import load_map
 from core.metrics import expected_calibration_error, pose_errors
+from core.pose.confidence import COVERAGE_QUANTILE, Calibration, PoseQuality
 
 SHARED = ("matcher.npz", "candidates.npz", "lifted.npz")
 
@@ -133,7 +133,7 @@ def _sigma_diagnosis(err: np.ndarray, sig: np.ndarray) -> dict[str, float | None
     if ok.sum() < 3:
         return {"factor_for_68": None, "spearman": None}
     rho = spearmanr(sig[ok], err[ok])[0]
-    # the coverage the map's sigma fit aims at (core.confidence.fit_sigma)
+    # the coverage the map's sigma fit aims at (core.pose.confidence.fit_sigma)
     return {"factor_for_68": float(np.quantile(err[ok] / sig[ok], COVERAGE_QUANTILE)),
             "spearman": _num(float(rho))}
 

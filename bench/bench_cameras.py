@@ -56,12 +56,12 @@ from bench_peer import references_of
 from cameras_scenes import peer_records, query_records, synthetic_renderer, write_variant_scene
 from cameras_variants import DEFAULT, VARIANTS
 
-from core.confidence import HEURISTIC_THRESHOLD
-from core.evaluate import truth_pose
-from core.io.mapio import Map, load_map
+from core.eval.evaluate import truth_pose
 from core.io.scenes import SceneImage, load_image, read_scene
-from core.localize import localize_image
+from core.map.mapio import Map, load_map
 from core.metrics import pose_errors
+from core.pose.confidence import HEURISTIC_THRESHOLD
+from core.query.localize import localize_image
 
 MODES = ("exact", "approximate", "unknown")
 

@@ -23,10 +23,11 @@ import numpy as np
 from sklearn.cross_decomposition import CCA
 
 from core.features.features2d import extract_2d
-from core.io.mapio import load_map
 from core.io.scenes import load_image, read_scene
-from core.localize import scale_query
+from core.map.mapio import load_map
 from core.matching.trainingset import pairs_for_image
+from core.query.config import map_config
+from core.query.localize import scale_query
 
 KS = (8, 32, 128)
 
@@ -54,7 +55,7 @@ def main() -> int:
     m = load_map(a.map)
     if m.candidates is None:
         sys.exit(f"{a.map} has no candidate index (build it with the fast preset)")
-    cfg = m.resolved_config
+    cfg = map_config(m.meta["config"])
     x2, k3 = [], []
     for f in files:
         with np.load(f) as z:

@@ -11,8 +11,8 @@ Each map is evaluated on the same queries (in-process; image decode included in 
 
 A variant may carry ``"prior": [radius_m, offset_m]`` (not a config section): each query then
 gets a position prior of that radius centred that far from its true camera centre
-(core.evaluate), e.g. ``'{"": {}, "prior1m": {"prior": [1.0, 0.5]}}'``; and ``"intrinsics":
-"approximate" | "unknown"``: the queries' intrinsics sent in that mode (core.localize), e.g.
+(core.eval.evaluate), e.g. ``'{"": {}, "prior1m": {"prior": [1.0, 0.5]}}'``; and ``"intrinsics":
+"approximate" | "unknown"``: the queries' intrinsics sent in that mode (core.query.localize), e.g.
 ``'{"exact": {}, "approx": {"intrinsics": "approximate"}}'``.
 
 Prints one table row per map (and variant) and writes JSON with the summaries and per-stage
@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 from common import add_scene_args
 
-from core.evaluate import evaluate
-from core.io.mapio import load_map
+from core.eval.evaluate import evaluate
+from core.map.mapio import load_map
 
 STAGES = ("features2d", "candidates", "matcher", "pose", "refine", "confidence")
 
@@ -70,7 +70,7 @@ def main() -> int:
             mode = variant.get("intrinsics", "exact")
             if a.warmup:
                 from core.io.scenes import load_image, read_scene
-                from core.localize import localize_image
+                from core.query.localize import localize_image
 
                 im = read_scene(a.scene).split(a.split)[0]
                 for _ in range(a.warmup):

@@ -43,13 +43,13 @@ from typing import Any
 import numpy as np
 from outofmap_sources import SOURCES
 
-from core.calibrate import crop_view
-from core.evaluate import truth_pose
+from core.build.calibrate import crop_view
+from core.eval.evaluate import truth_pose
 from core.geometry import Camera
-from core.io.mapio import Map, load_map
 from core.io.scenes import load_image, read_scene
-from core.localize import LocalizationResult, localize_image
+from core.map.mapio import Map, load_map
 from core.metrics import expected_calibration_error, pose_errors, reliability, wilson_upper
+from core.query.localize import LocalizationResult, localize_image
 
 MAX_POS_M, MAX_ROT_DEG = 0.10, 5.0  # "correct": within (10 cm, 5 deg)
 BINS = 10
@@ -286,7 +286,7 @@ def print_report(res: dict[str, Any]) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--map", required=True, help="map directory (core.io.mapio.load_map)")
+    ap.add_argument("--map", required=True, help="map directory (core.map.mapio.load_map)")
     ap.add_argument("--sources", default=",".join(SOURCES),
                     help=f"comma-separated, of {sorted(SOURCES)}")
     ap.add_argument("--exclude", default="", help="sources of the map's own scene, e.g. 7scenes")

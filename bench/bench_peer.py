@@ -44,18 +44,12 @@ from pathlib import Path
 import numpy as np
 from common import add_scene_args, scene_images
 
-from core.io.mapio import load_map
 from core.io.scenes import load_image
-from core.localize import localize_image
-from core.metrics import pose_errors
+from core.map.mapio import load_map
+from core.metrics import observed_percentile, pose_errors
+from core.query.localize import localize_image
 
 DEFAULT_VARIANTS = {"refine": {}, "norefine": {"refine": {"enabled": False}}}
-
-
-def observed_percentile(v: np.ndarray, q: float, axis: int | None = None) -> np.ndarray:
-    """The ``q``-th percentile of ``v`` as an observed value ('inverted_cdf': inf when that
-    share of the queries is unlocalized), along ``axis``."""
-    return np.asarray(np.percentile(v, q, axis=axis, method="inverted_cdf"))
 
 
 def summary(pos: np.ndarray, rot: np.ndarray) -> dict[str, float]:
@@ -94,7 +88,7 @@ def paired_versus(a_pos: np.ndarray, a_rot: np.ndarray, b_pos: np.ndarray, b_rot
         # a resample whose median is unlocalized gives +-inf: an end of the interval is
         # infinite only when more than 2.5 % of the resamples are
         boot = boot[~np.isnan(boot)]
-        lo, hi = (np.percentile(boot, [2.5, 97.5], method="inverted_cdf") if len(boot)
+        lo, hi = (observed_percentile(boot, [2.5, 97.5]) if len(boot)
                   else (math.nan, math.nan))
         key = "cm" if name == "position" else "deg"
         out[f"median_{name}_diff_{key}"] = float(diff)

@@ -24,21 +24,22 @@ from pathlib import Path
 import numpy as np
 from common import add_scene_args, scene_images
 
-from core.io.mapio import Map, load_map
 from core.io.scenes import load_image
-from core.localize import Matches, match_image
+from core.map.mapio import Map, load_map
 from core.matching.trainingset import pairs_for_image
 from core.pose.estimate import estimate_pose
+from core.query.config import map_config
+from core.query.localize import Matches, match_image
 
 STAGES = ("shortlist", "coarse", "forest", "two_way", "inliers")
 
 
 def stage_pairs(m: Map, mt: Matches) -> dict[str, np.ndarray]:
     """Pair keys i2 * N3 + i3 surviving each stage: the matching stages as
-    core.localize recorded them (``Matches.stages``), then the pose stage's inliers."""
+    core.query.localize recorded them (``Matches.stages``), then the pose stage's inliers."""
     n3 = m.n_keypoints
     out = {name: i2 * n3 + i3 for name, (i2, i3) in mt.stages.items()}
-    est = estimate_pose(mt.points2d, mt.points3d, mt.camera, m.resolved_config["pose"],
+    est = estimate_pose(mt.points2d, mt.points3d, mt.camera, map_config(m.meta["config"])["pose"],
                         prior=mt.probability) if len(mt.points2d) >= 4 else None
     keys = mt.index2d * n3 + mt.index3d
     out["inliers"] = keys[est.inliers] if est is not None else np.zeros(0, np.int64)
@@ -56,7 +57,7 @@ def main() -> int:
     results: dict[str, dict] = {"scene": a.scene, "queries": len(queries), "maps": {}}
     for md in a.maps:
         m = load_map(md)
-        cfg = m.resolved_config
+        cfg = map_config(m.meta["config"])
         n_true, hit = 0, {s: 0 for s in STAGES}
         n_pairs = {s: 0 for s in STAGES}
         for im in queries:

@@ -25,9 +25,9 @@ import numpy as np
 from common import add_scene_args, scene_images
 
 from core.geometry import project
-from core.io.mapio import load_map
 from core.io.scenes import load_image
-from core.localize import localize_image
+from core.map.mapio import load_map
+from core.query.localize import localize_image
 
 DEPTH_BINS_M = ((0.0, 1.5), (1.5, 2.5), (2.5, 100.0))
 

@@ -23,16 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
-from core.evaluate import evaluate
+from core.eval.evaluate import evaluate
 from core.features.features2d import extract_2d
-from core.io.mapio import Map, load_map
 from core.io.scenes import load_image, read_scene
+from core.map.mapio import Map, load_map
 from core.matching.candidates import CandidateIndex, _make_index
 
 
 def distractor_descriptors(scene_dir: Path | None, n: int, rng: np.random.Generator) -> np.ndarray:
     if scene_dir is None:
-        from core.synthetic import make_demo_scene
+        from core.datasets.synthetic import make_demo_scene
 
         scene_dir = Path(tempfile.mkdtemp()) / "distractors"
         make_demo_scene(scene_dir, seed=11)

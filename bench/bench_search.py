@@ -2,14 +2,14 @@
 
     .venv/bin/python bench/bench_search.py --scene SCENE --work-dir WORK \
         [--preset fast] [--searches grid,halving,halving:exact:binned] \
-        [--config '{"matcher": {...}}'] [--rows-cache /tmp/rows.npz] \
+        [--config '{"matcher": {...}}'] [--rows-cache rows.npz] \
         --out bench/results/search.json
 
 A search is ``grid`` or ``halving``, optionally with the coarse tree's builder after a colon
 and the forest's after a second one (``halving:exact``, ``halving:binned:exact``,
 ``grid:binned:binned``; default: the preset's), so that builders compare in one run.
 
-The training pairs come from the build's work directory (core.mapbuild's cached 3D features
+The training pairs come from the build's work directory (core.build.mapbuild's cached 3D features
 and per-image pairs; only the negatives are drawn again, as a build does), so the scene must
 have been built with that work dir and preset once. ``--rows-cache`` keeps the rows (X, y)
 in an .npz outside the repository for the next run. Each search then trains the whole matcher
@@ -32,10 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from core.build.mapbuild import BuildContext, features3d_stage, trainingset_stage
+from core.build.presets import build_config
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.io.scenes import read_scene
-from core.mapbuild import BuildContext, features3d_stage, trainingset_stage
 from core.matching.matcher import (
     DEFAULT_CONFIG,
     DescriptorMatcher,
@@ -44,7 +45,6 @@ from core.matching.matcher import (
     train_matcher,
 )
 from core.parallel import Parallel
-from core.presets import build_config
 
 HOLDOUT_ROWS = 100_000
 

@@ -7,7 +7,7 @@
 A run of ``bench_localize.py`` is one draw of the robust pose search (MLESAC samples from a
 seeded RNG): with a few dozen queries its median error moves with the seed by about as much
 as presets differ. Here the matches of every query are computed once per map
-(``core.localize.match_image``, cached on disk under ``--cache`` so that an interrupted run of
+(``core.query.localize.match_image``, cached on disk under ``--cache`` so that an interrupted run of
 the slow paper preset resumes), then the map's pose stage (``core.pose.estimate.estimate_pose``, its
 stored config, or that config with the ``--pose`` overrides for every map) runs with seeds
 0..N-1. Reported per map: median position / rotation and the
@@ -35,11 +35,12 @@ from common import add_scene_args, metrics, scene_images
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera
-from core.io.mapio import Map, load_map
 from core.io.scenes import SceneImage, load_image
-from core.localize import match_image
+from core.map.mapio import Map, load_map
 from core.metrics import pose_errors
 from core.pose.estimate import estimate_pose
+from core.query.config import map_config
+from core.query.localize import match_image
 
 METRICS = ("median_position_m", "median_rotation_deg", "within_5cm_5deg")
 
@@ -96,7 +97,7 @@ def main() -> int:
         m = load_map(md)
         matches = cached_matches(m, md, images, Path(a.cache))
         try:
-            pose_cfg = merge_config(m.resolved_config["pose"], pose_overrides, "--pose")
+            pose_cfg = merge_config(map_config(m.meta["config"])["pose"], pose_overrides, "--pose")
         except InvalidInputError as e:
             sys.exit(str(e))
         pos = np.full((a.seeds, len(images)), np.inf)

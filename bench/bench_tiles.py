@@ -3,7 +3,7 @@
 Each run (untiled, then each tile size) is a separate process, so its peak resident memory
 (ru_maxrss, which includes reading the cloud) is its own. Writes bench/results/tiles.json.
 
-    .venv/bin/python bench/bench_tiles.py --cloud /tmp/scenes/rk3/cloud.ply --tiles 1.5 3
+    .venv/bin/python bench/bench_tiles.py --cloud scenes/rk3/cloud.ply --tiles 1.5 3
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_one(cloud: str, preset: str, tile_m: float | None, out: str) -> None:
     """Child: extract features (tiled if tile_m), save them and print a JSON record."""
     sys.path.insert(0, str(ROOT))
+    from core.build.presets import build_config
     from core.features import features3d, tiles
     from core.io import clouds
-    from core.presets import build_config
 
     cfg = dict(build_config(preset)["features3d"])
     cfg["tile_m"] = tile_m
@@ -62,7 +62,8 @@ def compare(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, obj
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--cloud", default="/tmp/scenes/rk3/cloud.ply")
+    ap.add_argument("--cloud", required=True,
+                    help="a scene's cloud file, e.g. scenes/rk3/cloud.ply")
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--tiles", type=float, nargs="+", default=[1.5, 3.0])
     ap.add_argument("--out", default=str(ROOT / "bench/results/tiles.json"))

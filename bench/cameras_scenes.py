@@ -143,11 +143,11 @@ def synthetic_renderer(spec: str, doc: dict, src: Path) -> Renderer:
     """``demo:SEED`` or ``realistic:SEED``: the world of ``scanloc demo-scene --seed SEED``
     (``--realistic``: with that scene's query photometry and JPEG, seeded per query). Checked
     against the scene: query 0 rendered with its own camera must look like the stored one."""
-    from core.realistic import DEFAULT_CONFIG as REAL
-    from core.realistic import photometric
-    from core.synthetic import DEFAULT_CONFIG as ROOM
-    from core.synthetic import make_world
-    from core.synthetic import render as render_view
+    from core.datasets.realistic import DEFAULT_CONFIG as REAL
+    from core.datasets.realistic import photometric
+    from core.datasets.synthetic import DEFAULT_CONFIG as ROOM
+    from core.datasets.synthetic import make_world
+    from core.datasets.synthetic import render as render_view
 
     kind, _, seed = spec.partition(":")
     if kind not in ("demo", "realistic") or not seed.isdigit():

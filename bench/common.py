@@ -11,6 +11,7 @@ import sys
 import numpy as np
 
 from core.io.scenes import Scene, SceneImage, read_scene
+from core.metrics import observed_percentile
 
 
 def add_scene_args(ap: argparse.ArgumentParser, every: bool = True) -> None:
@@ -35,5 +36,5 @@ def metrics(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """Errors (..., Q) -> (..., 3): median position m, median rotation deg, fraction within
     5 cm and 5 deg; the definitions of core.metrics.summarize (median = an observed error)."""
     ok = (pos <= 0.05) & (rot <= 5.0)
-    med = [np.percentile(v, 50, axis=-1, method="inverted_cdf") for v in (pos, rot)]
+    med = [observed_percentile(v, 50, axis=-1) for v in (pos, rot)]
     return np.stack([*med, ok.mean(axis=-1)], -1)

@@ -67,8 +67,8 @@ def prepare(a: argparse.Namespace, work: Path) -> tuple[Path, Path]:
             sys.exit("--map needs --scene (the query images)")
         (models / MAP_ID).symlink_to(a.map.resolve(), target_is_directory=True)
         return models, a.scene
-    from core.mapbuild import build_map
-    from core.synthetic import make_demo_scene
+    from core.build.mapbuild import build_map
+    from core.datasets.synthetic import make_demo_scene
 
     t0 = time.perf_counter()
     scene = work / "scene"

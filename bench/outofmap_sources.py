@@ -5,13 +5,14 @@ Every source is a generator ``generate(n, seed)`` of ``n`` samples ``(name, imag
 width and height are the image's. The same (n, seed) gives the same images; names are unique
 within a source. ``SOURCES`` is the registry, by name:
 
-- ``synthetic``: views of core.synthetic rooms with seeds >= 1000 (demo maps use small seeds),
+- ``synthetic``: views of core.datasets.synthetic rooms with seeds >= 1000 (demo maps use small
+  seeds),
   the demo room's geometry with other textures. Plain renders, 640x480, f = 525 px.
 - ``sklearn``: scikit-learn's two sample photos (china.jpg, flower.jpg) warped into many images
-  by a random rotation, scale, crop and flip and core.realistic.photometric changes. The
+  by a random rotation, scale, crop and flip and core.datasets.realistic.photometric changes. The
   synthetic rooms' textures are crops of the same two photos, so against a synthetic map this
   is a hard case (real texture of the map, wrong geometry).
-- ``7scenes``: colour frames of 7-Scenes redkitchen (/work/shared/data/7scenes-redkitchen),
+- ``7scenes``: colour frames of 7-Scenes redkitchen (../shared/data/7scenes-redkitchen),
   available only when that directory exists; exclude it for a 7-Scenes map. Intrinsics
   fx = fy = 525, cx = 320, cy = 240 px: the README's colour figures (585 / 320 / 240 there is
   the depth camera's K).
@@ -30,11 +31,11 @@ import cv2
 import numpy as np
 
 from core.config import merge_config
+from core.datasets.realistic import DEFAULT_CONFIG as REALISTIC_CONFIG
+from core.datasets.realistic import photometric
+from core.datasets.synthetic import DEFAULT_CONFIG as ROOM_CONFIG
+from core.datasets.synthetic import _sample_photos, make_cameras, make_world, render
 from core.geometry import Camera
-from core.realistic import DEFAULT_CONFIG as REALISTIC_CONFIG
-from core.realistic import photometric
-from core.synthetic import DEFAULT_CONFIG as ROOM_CONFIG
-from core.synthetic import _sample_photos, make_cameras, make_world, render
 
 Sample = tuple[str, np.ndarray, Camera]  # name, (H, W, 3) BGR uint8, intrinsics (px)
 
@@ -57,7 +58,7 @@ def _check(n: int, seed: int) -> None:
 
 
 def synthetic_rooms(n: int, seed: int = 0) -> Iterator[Sample]:
-    """``n`` views (640x480, f = 525 px) of core.synthetic rooms seeded
+    """``n`` views (640x480, f = 525 px) of core.datasets.synthetic rooms seeded
     ``ROOM_SEED_BASE + 1000 * seed + r``, ``VIEWS_PER_ROOM`` views of room r on its loop."""
     _check(n, seed)
     w, h = SIZE
@@ -98,7 +99,7 @@ def _warp_photo(photo: np.ndarray, rng: np.random.Generator, out_w: int, out_h: 
 
 def sklearn_photos(n: int, seed: int = 0) -> Iterator[Sample]:
     """``n`` images made from china.jpg / flower.jpg (alternating): 640x480 or (one in four)
-    480x640, a random warp (``_warp_photo``), core.realistic.photometric with its default
+    480x640, a random warp (``_warp_photo``), core.datasets.realistic.photometric with its default
     query settings; horizontal field of view 45-75 degrees."""
     _check(n, seed)
     photos = _sample_photos()  # RGB, the files load_sample_images reads (without PIL)
@@ -233,7 +234,7 @@ class Source:
 
 
 SOURCES: dict[str, Source] = {
-    "synthetic": Source("core.synthetic rooms, seeds >= 1000", synthetic_rooms),
+    "synthetic": Source("core.datasets.synthetic rooms, seeds >= 1000", synthetic_rooms),
     "sklearn": Source("scikit-learn sample photos, warped and re-exposed", sklearn_photos),
     "7scenes": Source("7-Scenes redkitchen colour frames", seven_scenes,
                       lambda: bool(seven_scenes_frames(SEVEN_SCENES_DIR))),

@@ -27,3 +27,15 @@ def merge_config(default: Mapping[str, Any], override: Mapping[str, Any] | None,
         else:
             out[key] = copy.deepcopy(value)
     return out
+
+
+def overlay(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """A preset built on another: ``over`` deep-merged onto a copy of ``base``, new keys
+    allowed (both are partial overrides of the stage defaults, checked when merged onto them)."""
+    out = copy.deepcopy(dict(base))
+    for key, value in over.items():
+        if isinstance(out.get(key), dict) and isinstance(value, Mapping):
+            out[key] = overlay(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out

@@ -38,9 +38,15 @@ def pose_errors(gt: Pose, est: Pose | None) -> tuple[float, float]:
     return position_error_m(gt, est), rotation_error_deg(gt.R, est.R)
 
 
+def observed_percentile(values: np.ndarray, q: float, axis: int | None = None) -> np.ndarray:
+    """The ``q``-th percentile (0-100) of ``values`` along ``axis`` as an observed value
+    ('inverted_cdf': never interpolated, so inf when that share of the queries is unlocalized);
+    the one definition every table, plot and benchmark uses."""
+    return np.asarray(np.percentile(values, q, axis=axis, method="inverted_cdf"))
+
+
 def _pct(values: np.ndarray, q: float) -> float:
-    # 'inverted_cdf' keeps a percentile equal to an observed error (inf when unlocalized).
-    return float(np.percentile(values, q, method="inverted_cdf")) if len(values) else math.nan
+    return float(observed_percentile(values, q)) if len(values) else math.nan
 
 
 def summarize(pos: Sequence[float], rot: Sequence[float], latencies_ms: Sequence[float],

@@ -58,8 +58,8 @@ def log(msg: str) -> None:
 
 def build_fixture(work: Path) -> tuple[Path, Path]:
     """(models dir holding map MAP_ID, scene dir)."""
-    from core.mapbuild import build_map
-    from core.synthetic import make_demo_scene
+    from core.build.mapbuild import build_map
+    from core.datasets.synthetic import make_demo_scene
 
     scene, models = work / "scene", work / "models"
     make_demo_scene(scene, seed=0, config=SCENE_CONFIG)

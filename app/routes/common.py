@@ -11,7 +11,7 @@ from fastapi import Path
 from app.errors import ErrorBody
 from app.schemas import JOB_ID_PATTERN, MAP_ID_PATTERN, MAP_ID_TEXT
 from core.errors import InvalidInputError
-from core.io.mapio import check_map_id
+from core.map.mapio import check_map_id
 
 __all__ = ["JOB_ID_PATTERN", "MAP_ID_PATTERN", "MapIdPath", "checked_map_id", "error_responses",
            "not_null"]

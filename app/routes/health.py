@@ -12,14 +12,15 @@ from app.errors import NotReadyError
 from app.routes.common import error_responses
 from app.schemas import Health, Ready
 from app.state import AppState, get_state
+from core import __version__
 
 router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health)
 async def healthz() -> Health:
-    """The process is alive (always 200)."""
-    return Health(status="ok")
+    """The process is alive (always 200), and its version."""
+    return Health(status="ok", version=__version__)
 
 
 @router.get("/readyz", response_model=Ready, responses=error_responses(503))

@@ -18,21 +18,21 @@ from app.routes.common import MAP_ID_PATTERN, checked_map_id, error_responses, n
 from app.schemas import LocalizeResponse, Timings
 from app.state import AppState, get_state
 from core.errors import InvalidInputError
-from core.intrinsics import (
+from core.io.exif import read_exif
+from core.io.scenes import decode_image
+from core.map.mapio import Map
+from core.pose.prior import PosePrior
+from core.query.intrinsics import (
     Intrinsics,
     Mode,
     check_pairs,
     parse_distortion,
     resolve_query_camera,
 )
-from core.io.exif import read_exif
-from core.io.mapio import Map
-from core.io.scenes import decode_image
-from core.multimap import MultiMapResult, localize_in_maps
-from core.prior import PosePrior
+from core.query.multimap import MultiMapResult, localize_in_maps
 
 if TYPE_CHECKING:
-    from core.localize import LocalizationResult
+    from core.query.localize import LocalizationResult
 
 # the request's limiter place, taken by AdmittedRoute before the body is read
 ADMISSION_SCOPE_KEY = "scanloc.admission"
@@ -177,7 +177,7 @@ def resolve_maps(state: AppState, fields: list[str] | None) -> list[Map]:
 
 
 def _check_previews(maps: list[Map]) -> None:
-    """409 unless every map holds a preview cloud (core.io.preview) to render from."""
+    """409 unless every map holds a preview cloud (core.map.preview) to render from."""
     for m in maps:
         if "preview.npz" not in (m.meta.get("files") or {}):
             raise ConflictError(f"map {m.map_id!r} was built without a preview cloud, so "
@@ -187,9 +187,9 @@ def _check_previews(maps: list[Map]) -> None:
 
 def _render(state: AppState, m: Map, img: Any, intr: Intrinsics, res: LocalizationResult,
             distortion: Any) -> str:
-    """The base64 PNG of ``res`` on map ``m`` (core.visualize), from the map's preview."""
-    from core.io.mapio import load_preview
-    from core.visualize import render_localization
+    """The base64 PNG of ``res`` on map ``m`` (core.eval.visualize), from the map's preview."""
+    from core.eval.visualize import render_localization
+    from core.map.mapio import load_preview
 
     cloud = load_preview(state.registry.models_dir / m.map_id)
     if cloud is None:  # replaced by a map without one since the request started
@@ -203,7 +203,7 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float],
               intrinsics: Intrinsics | None = None,
               attempts: list[dict[str, Any]] | None = None,
               render_png: str | None = None, mode: Mode | None = None) -> LocalizeResponse:
-    """The result's one JSON shape (core.localize.LocalizationResult.to_dict), with the map,
+    """The result's one JSON shape (core.query.localize.LocalizationResult.to_dict), with the map,
     the intrinsics used (estimated ones where the pose estimated them), the service's own
     stage timings (queue and decode included) and every map's answer."""
     doc = res.to_dict()

@@ -38,9 +38,9 @@ from app.schemas import (
 )
 from app.settings import Settings
 from app.state import AppState, get_state, iso
+from core.build.presets import STAGE_DEFAULTS, build_config
 from core.errors import InvalidInputError, SceneFormatError
-from core.io.mapio import Map
-from core.presets import STAGE_DEFAULTS, build_config
+from core.map.mapio import Map
 
 router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
 public = APIRouter(tags=["maps"])  # map discovery: open, admins see more

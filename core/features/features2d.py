@@ -12,15 +12,7 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "max_keypoints": 2000,        # strongest SIFT responses kept per image (0 = all)
-    "root_sift": False,           # RootSIFT (Arandjelovic & Zisserman 2012) instead of SIFT
-    "contrast_threshold": 0.02,   # OpenCV SIFT contrastThreshold (lower -> more keypoints)
-    "edge_threshold": 10.0,       # OpenCV SIFT edgeThreshold
-    "n_octave_layers": 3,
-    "sigma": 1.6,
-}
+from core.features.defaults import FEATURES2D as DEFAULT_CONFIG
 
 
 @dataclass(frozen=True)
@@ -79,7 +71,7 @@ def extract_2d(image: np.ndarray, config: Mapping[str, Any] | None = None) -> Fe
 
 class FeatureCache:
     """One query image's features, shared by its localizations in several maps
-    (core.multimap): ``get`` computes them once per features2d config and query scale, so a
+    (core.query.multimap): ``get`` computes them once per features2d config and query scale, so a
     map built with other SIFT options still gets its own. One cache per query image; not for
     use from several threads at once."""
 

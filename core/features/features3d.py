@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -34,50 +34,14 @@ from scipy.spatial import cKDTree
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.features import rift, scalespace
+from core.features.defaults import FEATURES3D as DEFAULT_CONFIG
 from core.features.pointcloud import CHUNK as _CHUNK
 from core.features.pointcloud import K_FIT as _K_FIT
 from core.features.pointcloud import check_points as _points
 from core.features.pointcloud import knn as _knn
 
-if TYPE_CHECKING:
-    from core.parallel import Parallel
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "detector": "sift3d",        # "sift3d" (DoG on colour/curvature) or "harris3d" (geometry)
-    "voxel_size": 0.01,          # m; input is voxel-averaged to this before everything
-    "normal_radius": 0.03,       # m; PCA radius for normals/curvature (<= 30 nearest points)
-    "sift3d": {
-        "min_scale": 0.01,       # m; sigma of the first detected scale (>= voxel_size)
-        "n_octaves": 3,          # octave o has base sigma min_scale * 2**o
-        "n_scales_per_octave": 3,
-        "min_contrast": 0.005,   # min |DoG| of intensity (intensity in [0, 1])
-        "min_contrast_curvature": 0.005,  # min |DoG| of surface variation (in [0, 1/3])
-        "edge_ratio": 10.0,      # max principal-curvature ratio of the DoG (as Lowe); 0 = off
-        "max_border_offset": 0.8,  # drop extrema whose Gaussian-weighted neighbourhood centroid
-                                   # is > this * sigma off in the tangent plane: a straight
-                                   # border gives 0.72, a corner 1.0; 0.5 also drops points
-                                   # less than ~sigma / 2 inside a border; >= 2 = off
-        "channel": "intensity",  # "intensity", "curvature" or "both" (union)
-    },
-    "harris3d": {
-        "radius": 0.04,          # m; neighbourhood of the normal covariance
-        "threshold": 1e-3,       # min response (det of the mean n n^T, at most 1/27)
-        "nms_radius": 0.03,      # m; a keypoint is the largest response within this radius
-    },
-    "rift": {
-        "radius": 0.08,          # m; support radius
-        "n_rings": 4,            # distance bins
-        "n_bins": 8,             # gradient-orientation bins over [0, pi] (wrapping, as PCL)
-        "gradient_radius": 0.03,  # m; intensity-gradient fit radius (<= 30 nearest points)
-    },
-    "max_keypoints": 30000,      # strongest kept (0 = all)
-    "tile_m": None,              # m; None = whole cloud at once; else cubic tiles of this edge
-                                 # with a margin (core.features.tiles): same keypoints and
-                                 # descriptors, memory bounded by the tile
-}
-
 _K_LOCAL = 64        # cap for extremum / Harris neighbourhoods
-_DEDUPE = 1.5        # keypoints closer than this many voxel sizes are merged
+DEDUPE_VOXELS = 1.5        # keypoints closer than this many voxel sizes are merged
 
 
 @dataclass(frozen=True)
@@ -105,7 +69,7 @@ class Keypoints3D:
         return int(self.xyz.shape[0])
 
 
-def _config(config: Mapping[str, Any] | None) -> dict[str, Any]:
+def resolve_config(config: Mapping[str, Any] | None) -> dict[str, Any]:
     cfg = merge_config(DEFAULT_CONFIG, config, "features3d")
     s, h, r = cfg["sift3d"], cfg["harris3d"], cfg["rift"]
     pos = {"voxel_size": cfg["voxel_size"], "normal_radius": cfg["normal_radius"],
@@ -140,7 +104,7 @@ def _config(config: Mapping[str, Any] | None) -> dict[str, Any]:
     return cfg
 
 
-def _check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
+def check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
     pts = _points("xyz", xyz)
     col = np.asarray(rgb)
     if col.dtype != np.uint8 or col.shape != pts.shape:
@@ -149,7 +113,7 @@ def _check_cloud(xyz: object, rgb: object) -> tuple[np.ndarray, np.ndarray]:
     return pts, col
 
 
-def _normals_curvature(xyz: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+def normals_curvature(xyz: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """PCA over <= 30 nearest points within radius: unit normals (N, 3), unoriented, and
     surface variation l0 / (l0 + l1 + l2) (N,) in [0, 1/3]."""
     import open3d as o3d  # heavy import: only where needed
@@ -344,7 +308,7 @@ def candidates(xyz: np.ndarray, inten: np.ndarray, normals: np.ndarray, curv: np
         vidx = np.zeros(0, np.int64)
         if len(pts):  # octave centroids -> nearest cloud point, then merge duplicates
             vidx = _nearest(xyz, pts)
-        keep = _local_max(xyz[vidx], score, _DEDUPE * vox)
+        keep = _local_max(xyz[vidx], score, DEDUPE_VOXELS * vox)
         vidx = vidx[keep]
         return Candidates(xyz[vidx], vidx, scale[keep], resp[keep], score[keep], key[keep])
 
@@ -373,10 +337,10 @@ def detect_keypoints(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     """Keypoints of a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8), after voxel
     downsampling. Returns xyz (K, 3) float64 (cloud points), scale (K,) float32 metres,
     response (K,) float32, strongest first."""
-    cfg = _config(config)
-    pts, col = _check_cloud(xyz, rgb)
+    cfg = resolve_config(config)
+    pts, col = check_cloud(xyz, rgb)
     vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))
-    normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
+    normals, curv = normals_curvature(vx, float(cfg["normal_radius"]))
     return _detect(vx, inten, normals, curv, cfg)
 
 
@@ -386,31 +350,26 @@ def describe_rift(xyz_cloud: np.ndarray, intensity_cloud: np.ndarray, normals_cl
     """RIFT at keypoints (K, 3) -> (K, n_rings * n_bins) float32 (see ``core.features.rift``);
     ``config`` is a features3d config (its "rift" options are used)."""
     return rift.describe_rift(xyz_cloud, intensity_cloud, normals_cloud, keypoints_xyz,
-                              _config(config)["rift"])
+                              resolve_config(config)["rift"])
 
 
 def extract_3d(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None,
-               progress: Callable[[str, float], None] | None = None,
-               par: Parallel | None = None) -> Keypoints3D:
+               progress: Callable[[str, float], None] | None = None) -> Keypoints3D:
     """Full pipeline on a coloured cloud (xyz (N, 3) metres, rgb (N, 3) uint8): voxel
-    downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``);
-    with config "tile_m" set, tile by tile (``core.features.tiles``), same result, the tiles
-    run by ``par`` (core.parallel; default: in this process).
+    downsampling, normals, keypoints (``detect_keypoints``), RIFT (``describe_rift``), over the
+    whole cloud at once (config "tile_m" is read by ``core.features.tiles.extract``, which the
+    map build calls).
     ``progress(stage, fraction in [0, 1])`` is called between stages."""
     def say(stage: str, frac: float) -> None:
         if progress is not None:
             progress(stage, frac)
 
-    cfg = _config(config)
-    if cfg["tile_m"] is not None:
-        from core.features.tiles import extract_3d_tiled  # imports this module
-
-        return extract_3d_tiled(xyz, rgb, cfg, float(cfg["tile_m"]), progress, par)
-    pts, col = _check_cloud(xyz, rgb)
+    cfg = resolve_config(config)
+    pts, col = check_cloud(xyz, rgb)
     say("voxel downsampling", 0.0)
     vx, inten = scalespace.voxelize(pts, col, float(cfg["voxel_size"]))
     say("normals", 0.02)
-    normals, curv = _normals_curvature(vx, float(cfg["normal_radius"]))
+    normals, curv = normals_curvature(vx, float(cfg["normal_radius"]))
     say(f"{cfg['detector']} keypoints", 0.12)
     kxyz, scale, resp = _detect(vx, inten, normals, curv, cfg)
     say("rift descriptors", 0.75)

@@ -32,7 +32,7 @@ from core.parallel import Parallel
 def margin_m(config: Mapping[str, Any] | None) -> float:
     """Margin (metres) a tile needs so that keypoints and descriptors in its core are those of
     the whole cloud: the largest support any keypoint's detection or descriptor reads."""
-    cfg = f3._config(config)
+    cfg = f3.resolve_config(config)
     vox, nr = float(cfg["voxel_size"]), float(cfg["normal_radius"])
     rc = cfg["rift"]
     # RIFT reads points within its radius, each with a gradient fit and a normal around it
@@ -55,7 +55,7 @@ def margin_m(config: Mapping[str, Any] | None) -> float:
             # snap (<= a cell diagonal) + neighbourhood + blur + a cell's extent twice (its
             # centroid vs its points; a cell cut by the margin's edge)
             reach.append(np.sqrt(3) * h + look + blur + 2 * np.sqrt(3) * h)
-        det = max(reach) + _curv(sc, nr) + f3._DEDUPE * vox  # + duplicate merging
+        det = max(reach) + _curv(sc, nr) + f3.DEDUPE_VOXELS * vox  # + duplicate merging
     return float(max(det, desc))
 
 
@@ -128,7 +128,7 @@ def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     corner, xyz, inten, cell = item
     vox = float(cfg["voxel_size"])
     vx, vin, vcell = _voxels(xyz, inten, cell, vox)
-    normals, curv = f3._normals_curvature(vx, float(cfg["normal_radius"]))
+    normals, curv = f3.normals_curvature(vx, float(cfg["normal_radius"]))
     c = f3.candidates(vx, vin, normals, curv, cfg, n_oct, origins)
     wc = vcell[c.voxel]
     core = np.all((wc >= corner) & (wc < corner + edge), axis=1)
@@ -140,6 +140,17 @@ def _tile_task(item: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
             sort[order])
 
 
+def extract(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None = None,
+            progress: Callable[[str, float], None] | None = None,
+            par: Parallel | None = None) -> f3.Keypoints3D:
+    """The map build's 3D features: ``features3d.extract_3d`` over the whole cloud, or with
+    config "tile_m" set ``extract_3d_tiled`` (the same keypoints, the tiles run by ``par``)."""
+    cfg = f3.resolve_config(config)
+    if cfg["tile_m"] is None:
+        return f3.extract_3d(xyz, rgb, cfg, progress)
+    return extract_3d_tiled(xyz, rgb, cfg, float(cfg["tile_m"]), progress, par)
+
+
 def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any] | None,
                      tile_m: float, progress: Callable[[str, float], None] | None = None,
                      par: Parallel | None = None) -> f3.Keypoints3D:
@@ -149,8 +160,8 @@ def extract_3d_tiled(xyz: np.ndarray, rgb: np.ndarray, config: Mapping[str, Any]
     ``progress(stage, fraction in [0, 1])`` is called per tile. ``par`` (core.parallel) runs
     the tiles, each task sent only its own tile's points (default: in this process); the
     result is the same whichever runs them."""
-    cfg = f3._config(config)
-    pts, col = f3._check_cloud(xyz, rgb)
+    cfg = f3.resolve_config(config)
+    pts, col = f3.check_cloud(xyz, rgb)
     vox = float(cfg["voxel_size"])
     margin = margin_m(cfg)
     if not isinstance(tile_m, int | float) or isinstance(tile_m, bool) or not tile_m >= margin:

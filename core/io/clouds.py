@@ -12,40 +12,20 @@ file (world) coordinates = ``xyz + origin``.
 
 from __future__ import annotations
 
-import math
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from core.errors import InvalidInputError, SceneFormatError
+from core.errors import SceneFormatError
+from core.io.defaults import MAX_POINTS
 
-MAX_POINTS = 50_000_000      # default limit on a loaded (thinned) cloud's points
 LARGE_COORD_M = 1e4          # an axis with |coordinate| above this gets an origin offset
 ORIGIN_GRID_M = 1000.0       # origins are multiples of this (readable, stable)
 BYTES_PER_POINT = 96         # peak memory per raw point while loading (file arrays + copies)
 GREY_PERCENTILES = (0.5, 99.5)
-
-# map build's "cloud" stage (core.presets.STAGE_DEFAULTS): how the scene's cloud is loaded
-DEFAULT_CONFIG: dict[str, object] = {
-    "voxel_size": None,          # m; thin the cloud on load to one point per voxel (None: off)
-    "max_points": MAX_POINTS,    # a loaded (thinned) cloud with more points is refused
-}
-
-
-def check_config(cfg: Mapping[str, object], where: str = "config.cloud") -> None:
-    """InvalidInputError for a voxel size that is not a positive number of metres (or null)
-    or a point limit that is not a positive integer."""
-    v, n = cfg["voxel_size"], cfg["max_points"]
-    if v is not None and (isinstance(v, bool) or not isinstance(v, int | float)
-                          or not (math.isfinite(v) and v > 0)):
-        raise InvalidInputError(f"{where}.voxel_size must be a positive number of metres or "
-                                f"null, got {v!r}")
-    integral = isinstance(n, int) or (isinstance(n, float) and n.is_integer())  # JSON 1.0
-    if isinstance(n, bool) or not integral or n < 1:  # type: ignore[operator]
-        raise InvalidInputError(f"{where}.max_points must be a positive integer, got {n!r}")
 
 
 @dataclass(frozen=True)

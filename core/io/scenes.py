@@ -38,7 +38,7 @@ from core.io.clouds import (
 class SceneImage:
     """One posed image of a scene. ``path`` is absolute; ``file`` as named in cameras.json.
     ``references``: other reference poses of the image by name (cameras.json's optional
-    ``references`` key, e.g. ``map_icp`` from core.io.importers.reference)."""
+    ``references`` key, e.g. ``map_icp`` from core.datasets.reference)."""
 
     file: str
     path: Path
@@ -184,12 +184,26 @@ def read_scene(root: str | os.PathLike[str]) -> Scene:
     return Scene(root, find_cloud(root), images, origin)
 
 
-def write_scene(root: Path, cloud: PointCloud, images: list[dict[str, object]]) -> None:
+def write_scene(root: Path, cloud: PointCloud, images: list[dict[str, object]], *,
+                origin: np.ndarray | None = None, source: object = None) -> None:
     """Write cloud.ply and cameras.json (image files must already be under root; poses in
-    the cloud's file frame)."""
+    the cloud's file frame; ``origin`` and ``source`` as ``write_cameras``)."""
     root.mkdir(parents=True, exist_ok=True)
     write_cloud(root / "cloud.ply", cloud)
-    doc = {"units": "metres", "convention": "x_cam = R @ x_world + t", "images": images}
+    write_cameras(root, images, origin=origin, source=source)
+
+
+def write_cameras(root: Path, images: list[dict[str, object]], *,
+                  origin: np.ndarray | None = None, source: object = None) -> None:
+    """Write root/cameras.json atomically: the ``images`` records (``image_record``), the
+    scene's ``origin`` (3,) metres when it is not zero (georeferenced scenes) and the
+    importer's ``source`` description when given (JSON-serialisable)."""
+    doc: dict[str, object] = {"units": "metres", "convention": "x_cam = R @ x_world + t"}
+    if source is not None:
+        doc["source"] = source
+    if origin is not None and np.any(origin):
+        doc["origin"] = np.asarray(origin, np.float64).tolist()
+    doc["images"] = images
     atomic_write_text(root / "cameras.json", json.dumps(doc, indent=1))
 
 

@@ -28,9 +28,9 @@ import numpy as np
 
 from core.errors import InvalidInputError
 from core.matching.binned import NodeArrays
+from core.matching.defaults import MAX_BINS
 
 N_BINS = 256          # codes per feature at most by default (uint8; up to 65,536: uint16)
-MAX_BINS = 65_536     # matcher.fine.bins at most (core.matching.search.check_config)
 BIN_ROWS = 100_000    # rows the thresholds are taken from (subsampled, seeded)
 TIE = 1e-7            # values closer than this are one value (scikit-learn's FEATURE_THRESHOLD)
 

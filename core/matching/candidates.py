@@ -18,18 +18,8 @@ import numpy as np
 
 from core.config import merge_config
 from core.errors import InvalidInputError, MapFormatError
+from core.matching.defaults import CANDIDATES as DEFAULT_CONFIG
 from core.matching.trainingset import first_n_per_group
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "enabled": False,          # paper preset: no shortlist (exhaustive product matching)
-    "k": 8,                    # nearest training descriptors per query keypoint
-    "max_per_keypoint": 6,     # training descriptors kept per 3D keypoint (0 = all)
-    "index": "hnsw",           # "hnsw" (faiss IndexHNSWFlat) or "flat" (exact)
-    "hnsw_m": 32,
-    "ef_construction": 80,
-    "ef_search": 48,
-    "seed": 0,
-}
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,6 @@ loading a map never unpickles code, unlike joblib/pickle of the sklearn objects.
 from __future__ import annotations
 
 import itertools
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -27,40 +26,15 @@ import numpy as np
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.matching import search
+from core.matching.defaults import MATCHER as DEFAULT_CONFIG
+from core.matching.defaults import MATCHER_CUT, check_matcher_config
+from core.matching.estimators import (
+    fit_task,
+    forest_specs,
+    grid_task,
+)
 from core.matching.trees import TreeEnsemble
 from core.parallel import Parallel
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "val_fraction": 0.2,           # the paper's 8:2 split for the grid search
-    "grid_max_samples": 120_000,   # rows used for the grid search (subsampled, stratified)
-    "fit_max_samples": 600_000,    # rows used for the final fit on all data (cap for memory)
-    # "grid": every grid point fitted on the 8:2 split; "halving": successive halving over the
-    # same grid and split, one fit per positive weight scoring every size (core.matching.search)
-    "search": "grid",
-    "halving": {"eta": 3, "min_rows": 10_000},  # keep 1/eta per rung; at least min_rows rows
-    "coarse": {
-        "max_splits": [255, 1023, 4095],      # grid: max splits (leaves - 1)
-        "positive_weight": [1.0, 4.0, 16.0],  # grid: cost of missing a positive
-        # "exact": scikit-learn's tree (the paper's); "binned": the same best-first Gini tree
-        # over <= 255 quantile thresholds per feature (core.matching.binned), 4-5x faster
-        "builder": "exact",
-    },
-    "fine": {
-        "n_trees": [50, 100],
-        "max_splits": [4095, 16383],
-        "positive_weight": [0.5, 1.0],
-        "max_features": "sqrt",
-        "min_samples_leaf": 1,
-        # "exact": scikit-learn's random forest (the paper's); "binned": the same forest over
-        # <= 255 thresholds per feature (core.matching.binnedforest), 4-8x faster
-        "builder": "exact",
-        # binned builder: codes per feature of the image descriptor's columns and of the scan
-        # descriptor's (each 2-65,536; over 256 the codes take two bytes)
-        "bins": [256, 256],
-    },
-    "n_jobs": -1,
-    "seed": 0,
-}
 
 
 @dataclass(frozen=True)
@@ -93,14 +67,14 @@ class DescriptorMatcher:
                          i3: np.ndarray, use_coarse: bool = True) -> Scored:
         """Both stages on given candidate pairs only (the fast preset's shortlist)."""
         if use_coarse and len(i2):
-            c = self.coarse.predict_pairs(desc2d, desc3d, i2, i3) > 0.5
+            c = self.coarse.predict_pairs(desc2d, desc3d, i2, i3) > MATCHER_CUT
             i2, i3 = i2[c], i3[c]
         return self._forest(desc2d, desc3d, i2, i3)
 
     def _forest(self, desc2d: np.ndarray, desc3d: np.ndarray, i2: np.ndarray, i3: np.ndarray
                 ) -> Scored:
-        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=0.5)
-        keep = p > 0.5
+        p = self.fine.predict_pairs(desc2d, desc3d, i2, i3, cut=MATCHER_CUT)
+        keep = p > MATCHER_CUT
         return Scored(i2[keep], i3[keep], p[keep], i2, i3)
 
 
@@ -137,15 +111,6 @@ def two_way_best(i2: np.ndarray, i3: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.flatnonzero(best2 & best3)
 
 
-def _fbeta(y: np.ndarray, pred: np.ndarray, beta: float) -> tuple[float, float, float]:
-    tp = float(np.sum(pred & (y == 1)))
-    prec = tp / max(float(pred.sum()), 1.0)
-    rec = tp / max(float((y == 1).sum()), 1.0)
-    b2 = beta * beta
-    f = (1 + b2) * prec * rec / max(b2 * prec + rec, 1e-12)
-    return f, prec, rec
-
-
 def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if n <= cap:
         return np.arange(n)
@@ -154,86 +119,6 @@ def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.
         ci = np.flatnonzero(y == c)
         idx.append(rng.choice(ci, size=max(1, int(cap * len(ci) / n)), replace=False))
     return np.sort(np.concatenate(idx))
-
-
-# The final forest is fitted in tasks of this many trees (the last may have fewer): trees
-# [a, b) of the forest are those RandomForestClassifier(n_estimators=b, random_state=seed)
-# adds to a warm start of a trees, which are the forest's own trees a..b-1 (scikit-learn's
-# warm start draws the earlier trees' seeds first). So the trees are the forest's, the same
-# whether the tasks run in one process or on a cluster, and whatever this number.
-TREES_PER_TASK = 4
-
-
-def _estimator(spec: tuple[Any, ...], cfg: Mapping[str, Any], n_jobs: int | None,
-               dim2d: int = 0) -> Any:
-    """A fresh scikit-learn estimator: ("tree", max_splits, positive_weight, seed) or
-    ("forest", n_trees, max_splits, positive_weight, seed[, first tree of the task]), on rows
-    whose first ``dim2d`` columns are the image descriptor's."""
-    from sklearn.ensemble import RandomForestClassifier
-    from sklearn.tree import DecisionTreeClassifier
-
-    if spec[0] == "tree":
-        _, splits, w, seed = spec
-        if cfg["coarse"].get("builder", "exact") == "binned":
-            from core.matching.binned import BinnedTreeClassifier
-
-            # one OpenMP thread in a worker (n_jobs 1), all cores in this process
-            return BinnedTreeClassifier(int(splits), float(w), seed,
-                                        n_threads=1 if n_jobs == 1 else None)
-        return DecisionTreeClassifier(criterion="gini", max_leaf_nodes=int(splits) + 1,
-                                      class_weight={0: 1.0, 1: float(w)}, random_state=seed)
-    nt, splits, w, seed = spec[1:5]
-    fc = cfg["fine"]
-    if fc.get("builder", "exact") == "binned":
-        from core.matching.binnedforest import BinnedForestClassifier
-
-        return BinnedForestClassifier(
-            int(nt), int(splits), float(w), fc["max_features"], int(fc["min_samples_leaf"]),
-            seed, first=int(spec[5]) if len(spec) > 5 else 0,
-            n_threads=1 if n_jobs == 1 else (os.cpu_count() or 1),
-            bins=tuple(fc["bins"]), dim2d=dim2d)
-    return RandomForestClassifier(
-        n_estimators=int(nt), criterion="gini", max_leaf_nodes=int(splits) + 1,
-        class_weight={0: 1.0, 1: float(w)}, max_features=fc["max_features"],
-        min_samples_leaf=int(fc["min_samples_leaf"]), n_jobs=n_jobs, random_state=seed)
-
-
-def _grid_task(spec: tuple[Any, ...], X_tr: np.ndarray, y_tr: np.ndarray, X_va: np.ndarray,
-               y_va: np.ndarray, cfg: Mapping[str, Any], n_jobs: int | None, dim2d: int = 0
-               ) -> tuple[float, float, float]:
-    """One grid point: fit on the training part, (F-beta, precision, recall) on the
-    validation part (F2 for the coarse tree, F0.5 for the forest)."""
-    m = _estimator(spec, cfg, n_jobs, dim2d).fit(X_tr, y_tr)
-    if spec[0] == "tree":
-        return _fbeta(y_va, m.predict(X_va) == 1, 2.0)
-    return _fbeta(y_va, m.predict_proba(X_va)[:, 1] > 0.5, 0.5)
-
-
-def _fit_task(spec: tuple[Any, ...], X: np.ndarray, y: np.ndarray, cfg: Mapping[str, Any],
-              n_jobs: int | None, binning: Any = None, dim2d: int = 0) -> list[Any]:
-    """The fitted trees of one final-fit task: the coarse tree, or trees [a, b) of the forest
-    for spec ("forest", b, max_splits, positive_weight, seed, a) (TREES_PER_TASK).
-    ``binning``: X's core.matching.binnedforest.Binning for a binned forest (computed once
-    for all tasks)."""
-    m = _estimator(spec, cfg, n_jobs, dim2d)
-    if spec[0] == "tree":
-        return [m.fit(X, y)]
-    from core.matching.binnedforest import BinnedForestClassifier
-
-    if isinstance(m, BinnedForestClassifier):  # its first tree is in the estimator already
-        return list(m.fit(X, y, binning).estimators_)
-    first = int(spec[5]) if len(spec) > 5 else 0
-    if first:
-        m.set_params(warm_start=True)
-        m.estimators_ = [None] * first  # stands for the trees before: only their count is read
-    m.fit(X, y)
-    return list(m.estimators_[first:])
-
-
-def forest_specs(n_trees: int, splits: int, w: float, seed: int) -> list[tuple[Any, ...]]:
-    """The final forest's tasks (TREES_PER_TASK trees each, the last the rest)."""
-    return [("forest", min(a + TREES_PER_TASK, n_trees), splits, w, seed, a)
-            for a in range(0, n_trees, TREES_PER_TASK)]
 
 
 def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
@@ -246,7 +131,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
 
     X: (M, dim2d + dim3d) float32 rows; y: (M,) labels in {0, 1}."""
     cfg = merge_config(DEFAULT_CONFIG, config, "matcher")
-    search.check_config(cfg)
+    check_matcher_config(cfg)
     X = np.asarray(X, np.float32)
     y = np.asarray(y).astype(np.int8)
     if X.ndim != 2 or len(X) != len(y) or not 0 < dim2d < X.shape[1]:
@@ -281,7 +166,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
         shared = {"X_tr": X[tr], "y_tr": y[tr], "X_va": X[va], "y_va": y[va], "cfg": cfg,
                   "n_jobs": n_jobs, "dim2d": dim2d}
         for step, (spec, (f, pr, rc)) in enumerate(zip(
-                specs, par.imap(_grid_task, specs, shared), strict=True)):
+                specs, par.imap(grid_task, specs, shared), strict=True)):
             say("matcher: grid", (step + 1) / total)
             if spec[0] == "tree":
                 results_c.append({"max_splits": spec[1], "positive_weight": spec[2], "f2": f,
@@ -317,7 +202,7 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
                                                               cfg["fine"]["bins"]))
     # in this process the coarse tree (one core) fits beside the forest's slices (each on
     # n_jobs threads), so no core idles while it runs; the trees are the same either way
-    trees = par.map(_fit_task, final, {"X": X_fit, "y": y_fit, "cfg": cfg, "n_jobs": n_jobs,
+    trees = par.map(fit_task, final, {"X": X_fit, "y": y_fit, "cfg": cfg, "n_jobs": n_jobs,
                                        "binning": binning, "dim2d": dim2d},
                     threads=2 if par.in_process else 1)
     report = {

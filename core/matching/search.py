@@ -35,39 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from core.errors import InvalidInputError
-
-SEARCHES = ("grid", "halving")
-# matcher.coarse.builder (core.matching.binned), matcher.fine.builder (.binnedforest)
-BUILDERS = ("exact", "binned")
-
-
-def check_config(cfg: Mapping[str, Any]) -> None:
-    """Raise InvalidInputError unless ``matcher.search``, ``matcher.halving`` and
-    ``matcher.coarse.builder`` / ``matcher.fine.builder`` are usable."""
-    if cfg.get("search") not in SEARCHES:
-        raise InvalidInputError(f"matcher.search must be one of {list(SEARCHES)}, "
-                                f"got {cfg.get('search')!r}")
-    for stage in ("coarse", "fine"):
-        builder = cfg.get(stage, {}).get("builder", "exact")
-        if builder not in BUILDERS:
-            raise InvalidInputError(f"matcher.{stage}.builder must be one of "
-                                    f"{list(BUILDERS)}, got {builder!r}")
-    from core.matching.binnedforest import MAX_BINS
-
-    bins = cfg.get("fine", {}).get("bins", [256, 256])
-    if not (isinstance(bins, list | tuple) and len(bins) == 2 and all(
-            not isinstance(b, bool) and isinstance(b, int | float) and float(b).is_integer()
-            and 2 <= b <= MAX_BINS for b in bins)):
-        raise InvalidInputError(f"matcher.fine.bins must be two integers in [2, {MAX_BINS}] "
-                                f"(codes per image / scan descriptor feature), got {bins!r}")
-    h = cfg.get("halving", {})
-    for key, lo in (("eta", 2), ("min_rows", 1)):
-        v = h.get(key)
-        integral = isinstance(v, int) or (isinstance(v, float) and v.is_integer())  # JSON 2.0
-        if isinstance(v, bool) or not integral or v < lo:
-            raise InvalidInputError(f"matcher.halving.{key} must be an integer >= {lo}, "
-                                    f"got {v!r}")
+from core.matching.estimators import fbeta, make_estimator
 
 
 def n_rungs(k: int, eta: int) -> int:
@@ -117,15 +85,13 @@ def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndar
     """One family: fit ``spec`` (the largest tree / forest of one positive weight) on X, y;
     (F-beta, precision, recall) on the validation rows of each (n_trees, max_splits) point,
     from the fitted trees cut to that size (F2 for the coarse tree, F0.5 for the forest)."""
-    from core.matching.matcher import _estimator, _fbeta
-
     spec, points = item
     from core.matching.binned import BinnedTreeClassifier
 
-    m = _estimator(spec, cfg, n_jobs, dim2d).fit(X, y)
+    m = make_estimator(spec, cfg, n_jobs, dim2d).fit(X, y)
     if isinstance(m, BinnedTreeClassifier):
         # numbered depth first, cut by the replayed split order (core.matching.binned)
-        return [_fbeta(y_va, m.pruned_proba(X_va, splits) > 0.5, 2.0) for _, splits in points]
+        return [fbeta(y_va, m.pruned_proba(X_va, splits) > 0.5, 2.0) for _, splits in points]
     trees = [m] if spec[0] == "tree" else list(m.estimators_)
     for est in trees:
         check_prefix(est)
@@ -137,7 +103,7 @@ def _family_task(item: tuple[tuple[Any, ...], list[tuple[int, int]]], X: np.ndar
             probs = [pruned_proba(e, X_va, splits) for e in trees]
             cum[splits] = np.concatenate([np.zeros((1, len(X_va))),
                                           np.cumsum(probs, axis=0)])
-        out.append(_fbeta(y_va, cum[splits][nt] / nt > 0.5, beta))
+        out.append(fbeta(y_va, cum[splits][nt] / nt > 0.5, beta))
     return out
 
 

@@ -22,17 +22,7 @@ from scipy.spatial import cKDTree
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose, project_points
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "alpha_px": 5.0,              # max 2D distance of a positive pair (paper: 5 px)
-    "beta_m": 0.5,                # negatives: min distance between 3D keypoints (paper: 0.5)
-    "gamma": 0.3,                 # negatives: min L2 distance of 3D descriptors (paper: 0.3)
-    "tau_px": 7,                  # Depth Block Filtering block size, pixels (odd)
-    "phi_m": 0.05,                # DBF depth tolerance beyond the block's nearest depth, metres
-    "negatives_per_positive": 4,  # random negatives drawn per positive
-    "hard_negatives_per_positive": 0,  # extra negatives from nearest 2D-descriptor neighbours
-    "seed": 0,
-}
+from core.matching.defaults import TRAININGSET as DEFAULT_CONFIG
 
 
 @dataclass(frozen=True)

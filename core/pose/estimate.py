@@ -16,7 +16,8 @@ error, scale ``sigma``) over the inliers, the inliers are re-selected with the t
 this is repeated (up to 3 rounds). This replaces the paper's R1PPnP refinement. Inliers are
 finally the points in front of the camera with reprojection error < ``threshold_px``.
 
-A ``pose_prior`` (``core.prior.PosePrior``: a ball around the camera centre, a rotation and / or
+A ``pose_prior`` (``core.pose.prior.PosePrior``: a ball around the camera centre, a rotation and
+/ or
 a gravity direction) restricts the search: MLESAC drops the hypotheses outside it before scoring;
 PoseLib and MAGSAC cannot filter inside their loops, so their result is dropped when outside.
 The refined pose is checked again; a pose outside the prior gives None, never a forced pose.
@@ -36,6 +37,7 @@ import poselib
 from core.config import merge_config
 from core.errors import InvalidInputError
 from core.geometry import Camera, Pose, check_array, project_points
+from core.pose.defaults import POSE as DEFAULT_CONFIG
 from core.pose.mlesac import (
     Admit,
     mlesac,
@@ -43,22 +45,7 @@ from core.pose.mlesac import (
     sigma_from_threshold,
     sq_errors,
 )
-from core.prior import PosePrior
-
-DEFAULT_CONFIG: dict[str, Any] = {
-    "method": "mlesac",  # "mlesac" (paper: MLESAC + P3P) | "poselib" (LO-RANSAC) | "magsac"
-    "threshold_px": 8.0,  # inlier threshold on reprojection error, px; MLESAC sigma = thr/2.448
-    "max_iterations": 10000,  # cap on minimal samples drawn
-    "min_iterations": 100,  # minimal samples drawn at least (before adaptive stop)
-    "confidence": 0.9999,  # probability of drawing one all-inlier sample (adaptive stop)
-    "sampling": "uniform",  # MLESAC samples: "uniform" (paper) | "guided" (by match prior)
-    "guided_floor": 0.01,  # guided: weight = max(prior - 0.5, 0) + floor
-    # "lm": robust Levenberg-Marquardt (PoseLib's refine_absolute_pose, Huber) on the inliers
-    # + inlier re-selection, repeated | "none"
-    "refine": "lm",
-    "min_inliers": 12,  # fewer inliers => no pose (None)
-    "seed": 0,  # RNG seed for the sampler (all methods)
-}
+from core.pose.prior import PosePrior
 
 REFINE_ROUNDS = 3  # LM + inlier re-selection rounds
 
@@ -79,8 +66,6 @@ class PoseEstimate:
     reprojection_rmse_px: float  # RMS reprojection error over inliers, pixels
     iterations: int
     score: float
-
-
 
 
 def poselib_camera(camera: Camera) -> dict[str, Any]:
@@ -264,7 +249,7 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
     """Robust ``cam_from_world`` from matches ``points2d`` (N, 2) px <-> ``points3d`` (N, 3) m.
 
     ``prior`` (N,): match probabilities in [0, 1] for guided sampling (``sampling="guided"``).
-    ``pose_prior``: bounds on the pose (``core.prior.PosePrior``); hypotheses outside it are
+    ``pose_prior``: bounds on the pose (``core.pose.prior.PosePrior``); hypotheses outside it are
     dropped (``"mlesac"``) or the backend's result is (``"poselib"``, ``"magsac"``), and the
     final (refined) pose must satisfy it. None: no bound (the result is then unchanged).
 
@@ -283,7 +268,7 @@ def estimate_pose(points2d: np.ndarray, points3d: np.ndarray, camera: Camera,
     if prior is not None:
         prior = check_array("prior", prior, (len(uv),))
     if pose_prior is not None and not isinstance(pose_prior, PosePrior):
-        raise InvalidInputError(f"pose_prior must be a core.prior.PosePrior, "
+        raise InvalidInputError(f"pose_prior must be a core.pose.prior.PosePrior, "
                                 f"got {type(pose_prior)}", field="pose_prior")
     if len(uv) < 4:
         return None

@@ -13,7 +13,7 @@ stop after
 With ``sampling="guided"`` (Guided-MLESAC, Tordoff & Murray 2005) a match is drawn with
 probability proportional to its ``prior`` (the forest's match probability minus 0.5, plus
 ``guided_floor``), and ``w`` is the inliers' share of the sampling weight; the scoring is
-unchanged. An optional ``admit`` callable (e.g. ``core.prior.PosePrior.admits``) drops the
+unchanged. An optional ``admit`` callable (e.g. ``core.pose.prior.PosePrior.admits``) drops the
 hypotheses it rejects before scoring: they cost no scoring and never become the best model (nor
 set the adaptive stop); when it rejects all of them the search runs to ``max_iterations`` and
 finds nothing. Config keys are those of ``core.pose.estimate.DEFAULT_CONFIG``.

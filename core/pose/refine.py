@@ -7,14 +7,13 @@ structural slack. After the paper's pose (MLESAC + P3P + refinement), this stage
 1. takes the ``views`` training views nearest the coarse pose (camera centre distance plus
    ``angle_weight_m`` metres per radian between optical axes, axes at most
    ``max_view_angle_deg`` apart);
-2. projects their lifted SIFT keypoints (``core.features.lift``: each training keypoint on its
+2. projects their lifted SIFT keypoints (``core.build.lift``: each training keypoint on its
    own ray at the cloud's depth) into the query with the coarse pose;
 3. matches every query keypoint to the lifted keypoints projected within ``radius_px`` of it
    by SIFT descriptor distance: the best, if it beats the nearest one from another 3D place
    (more than ``distinct_m`` away) by ``ratio``, one query keypoint per lifted keypoint;
 4. solves the pose from those matches with PoseLib LO-RANSAC (threshold ``threshold_px``,
-   Cauchy bundle adjustment), seeded with the coarse pose; ``rounds`` > 1 repeats 2-4 around
-   the new pose.
+   Cauchy bundle adjustment), seeded with the coarse pose.
    With ``view_offsets`` the pose is then re-solved with one 2D offset per training view
    (``solve_view_offsets``); with ``learned_weight`` > 0 that final solve also fits the learned
    matches within their threshold of the RANSAC pose, each weighted ``learned_weight``
@@ -27,7 +26,6 @@ The refined pose is kept only when it is at least as well supported as the coars
 scored on the same matches by the MSAC cost (truncated squared reprojection error, lower is
 better): ``sum min(e^2 / T^2, 1)`` over the learned matches (T = their pose threshold) plus
 the same over the guided matches (T = ``threshold_px``); a match behind the camera costs 1.
-``learned_threshold_px`` > 0 sets the learned matches' T instead (input image px).
 So a refinement never returns a worse-supported pose than its input. (A count of inliers
 would not do: around a good coarse pose nearly every guided match is already an inlier.)
 
@@ -48,8 +46,9 @@ from scipy.spatial import cKDTree
 
 from core.config import merge_config
 from core.errors import InvalidInputError
-from core.features.lift import LiftedFeatures
+from core.features.lifted import LiftedFeatures
 from core.geometry import Camera, Pose, project_points, view_distance
+from core.pose.defaults import REFINE as DEFAULT_CONFIG
 from core.pose.estimate import (
     from_poselib,
     poselib_camera,
@@ -57,31 +56,11 @@ from core.pose.estimate import (
     to_poselib,
 )
 
-DEFAULT_CONFIG: dict[str, Any] = {
-    "enabled": False,        # off in the paper preset (the method as published)
-    "views": 8,              # training views whose lifted keypoints are matched
-    "max_view_angle_deg": 50.0,  # optical axes at most this far from the coarse pose's
-    "angle_weight_m": 1.0,   # view distance = centre distance + this many m per rad of axis angle
-    "radius_px": 12.0,       # search radius around each projection under the coarse pose, px
-    "neighbours": 16,        # lifted projections considered per query keypoint (nearest first)
-    "ratio": 0.85,           # best / second-best descriptor distance (second from elsewhere)
-    "distinct_m": 0.03,      # lifted points closer than this are the same place (no ratio test)
-    "max_descriptor_distance": 0.8,  # L2 distance of unit SIFT descriptors, at most
-    "threshold_px": 3.0,     # inlier threshold of the refined pose, px
-    "max_iterations": 1000,  # LO-RANSAC samples at most
-    "rounds": 1,             # guided matching + solve repeated around the new pose
-    "min_inliers": 20,       # fewer guided inliers: keep the coarse pose
-    "learned_threshold_px": 0.0,  # T of the learned matches in the support (0 = pose threshold)
-    "max_view_offset_px": 0.0,  # training views disagreeing by more: keep the coarse pose (0 = off)
-    "view_offsets": False,   # solve the pose with one 2D offset per training view (zero-sum)
-    # > 0: the final solve also fits the learned matches within their threshold of the
-    # RANSAC pose (no view offset: they come from the cloud, not from a training pose), each
-    # weighted this much against a guided match (0 = the guided matches alone; measured:
-    # helps the validation split and synthetic rooms, hurts the 7-Scenes dev split: README)
-    "learned_weight": 0.0,
-    "seed": 0,
-}
-
+MIN_DEPTH_M = 0.05  # lifted points nearer the camera than this are not projected (behind / at it)
+# the per-view offsets are fitted on the matches within OFFSET_BAND x threshold_px of the pose
+# (the rest are outliers to them), each view with at least MIN_PER_VIEW such matches
+OFFSET_BAND = 3.0
+MIN_PER_VIEW = 8
 
 @dataclass(frozen=True)
 class Refinement:
@@ -107,18 +86,16 @@ class Refinement:
 
 def check_config(cfg: Mapping[str, Any]) -> None:
     pos = ("radius_px", "threshold_px", "distinct_m", "max_descriptor_distance",
-           "angle_weight_m", "max_view_angle_deg", "learned_threshold_px", "max_view_offset_px",
-           "learned_weight")
+           "angle_weight_m", "max_view_angle_deg", "learned_weight")
     for key in pos:
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
-                or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_threshold_px",
-                                                     "max_view_offset_px", "learned_weight")):
+                or v < 0 or (v == 0 and key not in ("angle_weight_m", "learned_weight")):
             raise InvalidInputError(f"refine.{key} must be a positive number, got {v!r}")
     r = cfg["ratio"]
     if isinstance(r, bool) or not isinstance(r, int | float) or not 0 < r <= 1:
         raise InvalidInputError(f"refine.ratio must be in (0, 1], got {r!r}")
-    for key, low in (("views", 1), ("neighbours", 2), ("max_iterations", 1), ("rounds", 1),
+    for key, low in (("views", 1), ("neighbours", 2), ("max_iterations", 1),
                      ("min_inliers", 4), ("seed", 0)):
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -148,7 +125,7 @@ def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, c
     sel = np.concatenate([np.arange(lifted.offsets[v], lifted.offsets[v + 1]) for v in views])
     uv, z, _ = project_points(camera, pose.transform(lifted.xyz[sel]))
     rad = float(cfg["radius_px"])
-    inside = (z > 0.05) & (uv[:, 0] > -rad) & (uv[:, 0] < camera.width + rad) \
+    inside = (z > MIN_DEPTH_M) & (uv[:, 0] > -rad) & (uv[:, 0] < camera.width + rad) \
         & (uv[:, 1] > -rad) & (uv[:, 1] < camera.height + rad)
     sel, uv = sel[inside], uv[inside]
     if len(sel) < 2:
@@ -181,8 +158,8 @@ def guided_matches(pose: Pose, keypoints: np.ndarray, descriptors: np.ndarray, c
     return i2[keep].astype(np.int64), li[keep].astype(np.int64)
 
 
-def _view_medians(r: np.ndarray, mask: np.ndarray, view: np.ndarray, min_per_view: int = 8
-                  ) -> dict[int, np.ndarray]:
+def _view_medians(r: np.ndarray, mask: np.ndarray, view: np.ndarray,
+                  min_per_view: int = MIN_PER_VIEW) -> dict[int, np.ndarray]:
     """Median residual (2,) px of each view with at least ``min_per_view`` matches in ``mask``."""
     out = {}
     for v in np.unique(view[mask]):
@@ -196,13 +173,14 @@ def view_debiased(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr
                   view: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Residuals (N, 2) px of ``pose`` (NaN where not in front) and in-front mask (N,). With
     ``view`` (N,) the training view of each match, each view's median residual among its
-    matches within 3 ``thr`` (views with at least 8), minus the mean of those medians (the
-    zero-sum gauge of ``solve_view_offsets``), is taken off its residuals."""
+    matches within ``OFFSET_BAND`` ``thr`` (views with at least ``MIN_PER_VIEW``), minus the
+    mean of those medians (the zero-sum gauge of ``solve_view_offsets``), is taken off its
+    residuals."""
     p, _, front = project_points(camera, pose.transform(X))
     r = p - uv
     if view is None or len(uv) == 0:
         return r, front
-    meds = _view_medians(r, front & (np.sum(r * r, axis=1) < (3 * thr) ** 2), view)
+    meds = _view_medians(r, front & (np.sum(r * r, axis=1) < (OFFSET_BAND * thr) ** 2), view)
     if len(meds) >= 2:
         mean = np.mean(list(meds.values()), axis=0)
         for v, med in meds.items():
@@ -211,7 +189,7 @@ def view_debiased(pose: Pose, uv: np.ndarray, X: np.ndarray, camera: Camera, thr
 
 
 def view_offset_px(pose: Pose, uv: np.ndarray, X: np.ndarray, view: np.ndarray,
-                   camera: Camera, thr: float, min_per_view: int = 8) -> float:
+                   camera: Camera, thr: float, min_per_view: int = MIN_PER_VIEW) -> float:
     """How far the training views disagree under ``pose``: for each view with at least
     ``min_per_view`` guided inliers (error < ``thr`` px), the norm of its inliers' median
     residual vector (px); the median of these over views (0 when fewer than two views).
@@ -336,26 +314,18 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
     check_config(cfg)
     kp = np.asarray(keypoints, np.float64).reshape(-1, 2)
     l2, l3, lthr = learned if learned is not None else (np.zeros((0, 2)), np.zeros((0, 3)), 1.0)
-    if float(cfg["learned_threshold_px"]) > 0:
-        lthr = float(cfg["learned_threshold_px"])
     thr = float(cfg["threshold_px"])
     lw = float(cfg["learned_weight"])
     pose = coarse
-    uv = X = np.zeros((0, 2))
-    li = i2 = np.zeros(0, np.int64)
-    for _ in range(int(cfg["rounds"])):
-        views = nearest_views(lifted, pose, cfg)
-        i2, li = guided_matches(pose, kp, descriptors, camera, lifted, views, cfg)
-        uv, X = kp[i2], lifted.xyz[li]
-        if len(uv) < int(cfg["min_inliers"]):
-            break
-        found = _solve(uv, X, camera, pose, cfg)
-        if found is None:
-            break
+    views = nearest_views(lifted, pose, cfg)
+    i2, li = guided_matches(pose, kp, descriptors, camera, lifted, views, cfg)
+    uv, X = kp[i2], lifted.xyz[li]
+    found = _solve(uv, X, camera, pose, cfg) if len(uv) >= int(cfg["min_inliers"]) else None
+    if found is not None:
         pose = found
         if cfg["view_offsets"] or lw > 0:
             p, _, front = project_points(camera, pose.transform(X))
-            near = front & (np.sum((p - uv) ** 2, axis=1) < (3 * thr) ** 2)
+            near = front & (np.sum((p - uv) ** 2, axis=1) < (OFFSET_BAND * thr) ** 2)
             if near.sum() >= int(cfg["min_inliers"]):
                 anchor = None
                 if lw > 0 and len(l2):
@@ -384,9 +354,6 @@ def refine_pose(coarse: Pose, keypoints: np.ndarray, descriptors: np.ndarray, ca
         reason = f"too few guided inliers ({n_after})"
     elif after > before:
         reason = "refined pose less supported than the coarse one"
-    elif float(cfg["max_view_offset_px"]) > 0 and offset > float(cfg["max_view_offset_px"]):
-        reason = (f"the training views disagree by {offset:.2f} px under the refined pose "
-                  "(their poses are inconsistent with each other and the cloud)")
     if reason is not None:
         return Refinement(coarse, False, len(uv), n_before, before, after, reason, offset,
                           **matched)

@@ -21,6 +21,7 @@ from fastapi import FastAPI
 from app import devserver
 from app.main import create_app
 from app.settings import Settings
+from tests.tiers import builds_map
 
 # a small demo scene (16 train, 3 query images, 1.5 cm cloud), at most 3000 3D keypoints and a
 # small matcher grid: the session's one map builds in ~20-40 s on 2 cores and localizes the
@@ -67,9 +68,10 @@ class Demo:
 
 
 @pytest.fixture(scope="session")
+@builds_map
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
-    from core.mapbuild import build_map
-    from core.synthetic import make_demo_scene
+    from core.build.mapbuild import build_map
+    from core.datasets.synthetic import make_demo_scene
 
     root = tmp_path_factory.mktemp("demo")
     scene = root / "scene"

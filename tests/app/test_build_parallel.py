@@ -38,7 +38,7 @@ def test_bad_settings_refuse_to_start(monkeypatch: pytest.MonkeyPatch, name: str
 
 
 def test_jobs_build_with_the_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import core.mapbuild
+    import core.build.mapbuild
 
     calls: list[dict[str, Any]] = []
 
@@ -46,7 +46,7 @@ def test_jobs_build_with_the_settings(tmp_path: Path, monkeypatch: pytest.Monkey
         calls.append(kw)
         raise SceneFormatError("fake")
 
-    monkeypatch.setattr(core.mapbuild, "build_map", fake_build)
+    monkeypatch.setattr(core.build.mapbuild, "build_map", fake_build)
     store = JobStore(tmp_path / ".jobs.sqlite3")
     mgr = JobManager(store, MapRegistry(tmp_path), build_jobs=2,
                      scheduler="tcp://127.0.0.1:8786")

@@ -14,7 +14,7 @@ import anyio
 import httpx
 import pytest
 
-from core.localize import LocalizationResult
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio

@@ -16,7 +16,7 @@ from app.main import create_app
 from app.schemas import LocalizeResponse
 from app.settings import Settings
 from core.errors import InvalidInputError
-from core.io.mapio import check_map_id
+from core.map.mapio import check_map_id
 from tests.app.conftest import ADMIN, Demo, assert_error, image_file, serve
 
 HTTP_METHODS = ("get", "put", "post", "delete", "options", "head", "patch", "trace")

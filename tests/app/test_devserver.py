@@ -16,8 +16,10 @@ from app import devserver
 
 def test_free_port_is_bindable() -> None:
     port = devserver.free_port()
+    assert 1024 <= port <= 65535
     with socket.socket() as s:
-        s.bind(("127.0.0.1", port))
+        s.bind(("127.0.0.1", port))  # raises OSError when the port is taken
+        assert s.getsockname() == ("127.0.0.1", port)
 
 
 def test_wait_ready_reports_a_server_that_exited(tmp_path: Path) -> None:

@@ -139,7 +139,7 @@ def test_the_dist_pattern_and_the_parser_agree() -> None:
 
     from app.routes.localize import DIST_PATTERN
     from core.errors import InvalidInputError
-    from core.intrinsics import parse_distortion
+    from core.query.intrinsics import parse_distortion
 
     for text in ("", "  ", "-0.2,0.05,0,0", "1 2 3 4 5", " .1, +2e-3 ,3.,4 ", "1,2,3",
                  "1,2,3,4,5,6", "a,b,c,d", "0,0,nan,0", "1,,2", "1e99,0,0,0", "1e999,0,0,0"):
@@ -155,7 +155,7 @@ def test_the_dist_pattern_and_the_parser_agree() -> None:
 
 async def test_distorted_photo_localizes_with_its_coefficients(models: Path, demo: Demo) -> None:
     from core.geometry import Camera
-    from tests.core.test_distortion import DIST, distort_image
+    from tests.core.query.test_distortion import DIST, distort_image
 
     q = demo.queries[1]
     cam = Camera(q.fx, q.fy, q.cx, q.cy, q.width, q.height)

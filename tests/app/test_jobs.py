@@ -51,7 +51,8 @@ def test_one_job_at_a_time_progress_failure_and_restart(tmp_path: Path) -> None:
     wait_for(lambda: store.get(a.id).state == "failed")
     assert store.get(a.id).error == "fake failure"
     assert store.get(a.id).finished_at
-    time.sleep(0.1)
+    # the stopped manager's worker ends after 'a' (stop() is then true): it never took 'b'
+    wait_for(lambda: mgr.stop(timeout=0.05))
     assert started == ["a"]
     assert store.get(b.id).state == "queued"
     store.close()

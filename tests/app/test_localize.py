@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from core.conventions import cam_from_world_from_arkit
 from core.geometry import Pose, matrix_from_quat_wxyz
 from core.io.scenes import load_image
-from core.localize import LocalizationResult
+from core.query.conventions import cam_from_world_from_arkit
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio
@@ -151,8 +151,8 @@ async def test_http_and_cli_share_one_result_shape(models: Path, demo: Demo) -> 
     """POST /localize answers LocalizationResult.to_dict() (what `scanloc localize` prints)
     plus the map's id and version and the intrinsics used (as the CLI adds them): the same
     field names, frames and values."""
-    from core.io.mapio import load_map
-    from core.localize import localize_image
+    from core.map.mapio import load_map
+    from core.query.localize import localize_image
 
     q = demo.queries[0]
     async with serve(models) as (_, c):

@@ -12,7 +12,7 @@ import pytest
 from app import memory
 from app.limiter import ConcurrencyLimiter
 from app.settings import Settings
-from core.localize import LocalizationResult
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, image_file, serve
 
 GLIBC = memory._glibc() is not None

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from core.geometry import Pose
-from core.localize import LocalizationResult
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 
@@ -35,15 +35,15 @@ def _fake(conf: dict[str, float]):
 @pytest.mark.anyio
 async def test_two_maps_answer_with_the_pose_of_a_single_one(
         two_maps: Path, demo: Demo, monkeypatch: pytest.MonkeyPatch) -> None:
-    import core.localize
+    import core.query.localize
 
     sift: list[int] = []
-    real = core.localize.extract_2d
+    real = core.query.localize.extract_2d
     def counted(image: Any, cfg: Any) -> Any:
         sift.append(1)
         return real(image, cfg)
 
-    monkeypatch.setattr(core.localize, "extract_2d", counted)
+    monkeypatch.setattr(core.query.localize, "extract_2d", counted)
     q = demo.queries[0]
     async with serve(two_maps) as (_, c):
         one = (await c.post("/localize", files=image_file(q.data), data=q.form())).json()

@@ -13,7 +13,8 @@ import subprocess
 import threading
 import time
 import uuid
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
+from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ from app import registry
 from app.registry import MapRegistry, Refresh
 from app.settings import MiB, Settings
 from core.errors import MapFormatError
-from core.io.mapio import Map, load_map, replace_dir
+from core.map.mapio import Map, load_map, replace_dir
 from tests.app.conftest import ADMIN, Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio
@@ -305,30 +306,38 @@ async def _failed(c: httpx.AsyncClient) -> dict[str, str]:
     return {f["id"]: f["reason"] for f in listing["failed"]}
 
 
-async def test_replica_picks_up_the_builders_maps_without_a_restart(models: Path,
-                                                                    demo: Demo) -> None:
+async def _localize(c: httpx.AsyncClient, demo: Demo, map_id: str = "demo") -> dict[str, Any]:
     q = demo.queries[0]
+    r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id=map_id))
+    assert r.status_code == 200, r.text
+    body: dict[str, Any] = r.json()
+    assert body["success"] is True
+    assert body["map_id"] == map_id
+    return body
 
-    async def localize(c: httpx.AsyncClient, map_id: str = "demo") -> dict[str, Any]:
-        r = await c.post("/localize", files=image_file(q.data), data=q.form(map_id=map_id))
-        assert r.status_code == 200, r.text
-        body: dict[str, Any] = r.json()
-        assert body["success"] is True
-        assert body["map_id"] == map_id
-        return body
 
+@asynccontextmanager
+async def _pair(models: Path) -> AsyncIterator[tuple[Any, httpx.AsyncClient, httpx.AsyncClient]]:
+    """A builder and a read-only replica on one models dir, both polling it."""
     async with serve(models, map_poll_s=POLL_S) as (_, builder), \
             serve(models, role="replica", map_poll_s=POLL_S) as (rapp, replica):
+        yield rapp, builder, replica
+
+
+async def test_replica_serves_a_new_map_id_without_a_restart(models: Path, demo: Demo) -> None:
+    async with _pair(models) as (_, builder, replica):
         v0 = await _version(replica, "demo")
         assert v0 is not None
         assert v0 == await _version(builder, "demo")
-
-        # a new map id appears
         publish(models, "second", models / "demo", "second-1")
         await eventually(lambda: _is(replica, "second", "second-1"), "new map served")
-        await localize(replica, "second")
+        await _localize(replica, demo, "second")
 
-        # a new version of a served map: the query in flight finishes on the old one
+
+async def test_replica_swaps_a_new_version_after_the_query_in_flight(models: Path,
+                                                                     demo: Demo) -> None:
+    async with _pair(models) as (rapp, builder, replica):
+        v0 = await _version(replica, "demo")
         state = rapp.state.scanloc
         real, entered, release = state.localize, threading.Event(), threading.Event()
         used: list[str] = []
@@ -344,7 +353,7 @@ async def test_replica_picks_up_the_builders_maps_without_a_restart(models: Path
             answers: list[dict[str, Any]] = []
 
             async def in_flight() -> None:
-                answers.append(await localize(replica))
+                answers.append(await _localize(replica, demo))
 
             tg.start_soon(in_flight)
             assert await anyio.to_thread.run_sync(entered.wait, 20)
@@ -352,12 +361,15 @@ async def test_replica_picks_up_the_builders_maps_without_a_restart(models: Path
             await eventually(lambda: _is(replica, "demo", "demo-2"), "new version served")
             release.set()
         assert answers[0]["map_version"] == v0
-        assert (await localize(replica))["map_version"] == "demo-2"
+        assert (await _localize(replica, demo))["map_version"] == "demo-2"
         assert used == [v0, "demo-2"]
         state.localize = real
         await eventually(lambda: _is(builder, "demo", "demo-2"), "builder follows too")
 
-        # half-written: no map.json yet, then complete: skipped, then served
+
+async def test_replica_skips_a_half_written_map_until_it_is_complete(models: Path,
+                                                                     demo: Demo) -> None:
+    async with _pair(models) as (_, _builder, replica):
         part = models / "partial"
         part.mkdir()
         shutil.copy2(models / "demo" / "keypoints3d.npz", part)
@@ -367,30 +379,44 @@ async def test_replica_picks_up_the_builders_maps_without_a_restart(models: Path
         assert await _version(replica, "partial") is None
         for f in sorted((models / "demo").iterdir(), key=lambda p: p.name == "map.json"):
             shutil.copy2(f, part)  # map.json last
-        await eventually(lambda: _is(replica, "partial", "demo-2"), "completed map served")
+        version = json.loads((models / "demo" / "map.json").read_text())["version"]
+        await eventually(lambda: _is(replica, "partial", version), "completed map served")
         assert "partial" not in await _failed(replica)
 
-        # a broken new version: the old one keeps serving, the failure is listed
+
+async def test_replica_keeps_serving_the_old_version_of_a_broken_one(models: Path,
+                                                                    demo: Demo) -> None:
+    async with _pair(models) as (_, _builder, replica):
+        publish(models, "second", models / "demo", "second-1")
+        await eventually(lambda: _is(replica, "second", "second-1"), "new map served")
         publish(models, "second", models / "demo", "second-2", corrupt="keypoints3d.npz")
         await eventually(lambda: _has_failed(replica, "second", "still serving version "
                                              "second-1"), "broken version listed")
         assert await _version(replica, "second") == "second-1"
-        assert (await localize(replica, "second"))["map_version"] == "second-1"
+        assert (await _localize(replica, demo, "second"))["map_version"] == "second-1"
 
-        # deleted through the builder's API: gone from the replica too
+
+async def test_replica_drops_a_map_the_builder_deleted(models: Path, demo: Demo) -> None:
+    async with _pair(models) as (_, builder, replica):
+        publish(models, "second", models / "demo", "second-1")
+        await eventually(lambda: _is(replica, "second", "second-1"), "new map served")
         r = await builder.delete("/maps/second", headers=ADMIN)
         assert r.status_code == 204, r.text
         await eventually(lambda: _is(replica, "second", None), "deleted map dropped")
         assert "second" not in await _failed(replica)
 
-        # the default map deleted (force): the replica is not ready until it is back
+
+async def test_replica_is_not_ready_while_its_default_map_is_gone(models: Path,
+                                                                 demo: Demo) -> None:
+    async with _pair(models) as (_, builder, replica):
+        publish(models, "spare", models / "demo", "spare-1")  # a copy to bring demo back from
         r = await builder.delete("/maps/demo", headers=ADMIN, params={"force": "true"})
         assert r.status_code == 204, r.text
         await eventually(lambda: _status(replica, "/readyz", 503), "not ready without demo")
-        publish(models, "demo", models / "partial", "demo-3")
+        publish(models, "demo", models / "spare", "demo-3")
         await eventually(lambda: _status(replica, "/readyz", 200), "ready again")
-        assert (await localize(replica))["map_version"] == "demo-3"
-        assert (await localize(builder))["map_version"] == "demo-3"
+        assert (await _localize(replica, demo))["map_version"] == "demo-3"
+        assert (await _localize(builder, demo))["map_version"] == "demo-3"
 
 
 async def _is(c: httpx.AsyncClient, map_id: str, version: str | None) -> bool:

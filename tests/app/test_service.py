@@ -14,7 +14,8 @@ from app.openapi_export import main as export_main
 from app.openapi_export import openapi_text
 from app.settings import Settings
 from app.state import get_state
-from core.localize import LocalizationResult
+from core import __version__
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, client_for, image_file, make_settings, serve
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -60,7 +61,7 @@ def test_create_app_reads_env_once(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
 @pytest.mark.anyio
 async def test_health_and_state(models: Path) -> None:
     async with serve(models) as (app, c):
-        assert (await c.get("/healthz")).json() == {"status": "ok"}
+        assert (await c.get("/healthz")).json() == {"status": "ok", "version": __version__}
         assert (await c.get("/readyz")).json() == {"status": "ready", "default_map": "demo",
                                                    "maps_loaded": 1}
         st = app.state.scanloc
@@ -90,7 +91,7 @@ async def test_metrics_are_per_app(models: Path, demo: Demo) -> None:
 
 def test_openapi_file_matches_the_app() -> None:
     assert OPENAPI.is_file(), "run `make openapi`"
-    # (the document lists the config options of core.presets.STAGE_DEFAULTS: a new option
+    # (the document lists the config options of core.build.presets.STAGE_DEFAULTS: a new option
     # changes it too)
     assert OPENAPI.read_text() == openapi_text(), "openapi/openapi.json drifted: `make openapi`"
     doc = json.loads(OPENAPI.read_text())

@@ -27,7 +27,7 @@ import pytest
 from app import devserver
 from app.server import GuardedH11Protocol, build_config, guarded_protocol, parse_args
 from app.settings import Settings
-from core.localize import LocalizationResult
+from core.query.localize import LocalizationResult
 from tests.app.conftest import ADMIN, Demo, Query, assert_error, image_file, serve
 
 MULTIPART = {"content-type": "multipart/form-data; boundary=b"}

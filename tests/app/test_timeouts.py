@@ -12,7 +12,7 @@ import anyio
 import pytest
 
 from app.settings import Settings
-from core.localize import LocalizationResult
+from core.query.localize import LocalizationResult
 from tests.app.conftest import Demo, assert_error, image_file, serve
 
 pytestmark = pytest.mark.anyio

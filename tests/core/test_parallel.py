@@ -16,11 +16,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from core import cli, parallel
+from core import parallel
+from core.build.mapbuild import build_map
+from core.cli import main as cli
+from core.datasets.synthetic import make_demo_scene
 from core.errors import InvalidInputError
-from core.mapbuild import build_map
 from core.parallel import Parallel, ParallelError, check_jobs, check_scheduler
-from core.synthetic import make_demo_scene
+from tests.tiers import builds_map
 
 # 24 small views (dense enough that the calibration's fold map localizes its held-out views),
 # 2 cm cloud; a two-point grid for each matcher stage (grid tasks), 8 final trees (two
@@ -86,6 +88,7 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
+@builds_map
 def in_process(scene: Path) -> dict[str, Any]:
     """map.json of the scene's map built in this process (jobs=1)."""
     out = scene.parent / "inproc"
@@ -155,15 +158,15 @@ def test_forest_tasks_grow_the_forests_own_trees() -> None:
     RandomForestClassifier grows, in order: the map does not depend on the task size."""
     from sklearn.ensemble import RandomForestClassifier
 
-    from core.matching import matcher
+    from core.matching import estimators, matcher
 
     rng = np.random.default_rng(0)
     X = rng.random((2000, 12), dtype=np.float32)
     y = (X[:, 0] + 0.3 * rng.random(2000) > 0.7).astype(np.int8)
     cfg = matcher.DEFAULT_CONFIG
-    specs = matcher.forest_specs(10, 63, 4.0, 7)
+    specs = estimators.forest_specs(10, 63, 4.0, 7)
     assert [(s[5], s[1]) for s in specs] == [(0, 4), (4, 8), (8, 10)]
-    trees = [t for s in specs for t in matcher._fit_task(s, X, y, cfg, 1)]
+    trees = [t for s in specs for t in estimators.fit_task(s, X, y, cfg, 1)]
     whole = RandomForestClassifier(n_estimators=10, max_leaf_nodes=64, random_state=7,
                                    class_weight={0: 1.0, 1: 4.0}, n_jobs=2).fit(X, y)
     assert len(trees) == 10
@@ -195,12 +198,12 @@ def test_build_on_a_dask_cluster_is_the_same_map(scene: Path, in_process: dict[s
 
     _same_map(_build(scene, "dask", scheduler=cluster), in_process)
     with Client(cluster, set_as_default=False) as client:  # both workers ran build tasks
-        assert set(client.run(_imported, "core.mapbuild").values()) == {True}
+        assert set(client.run(_imported, "core.build.mapbuild").values()) == {True}
 
 
 def test_cli_build_map_jobs_and_scheduler(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                           capsys: pytest.CaptureFixture[str]) -> None:
-    import core.mapbuild
+    import core.build.mapbuild
 
     calls: list[dict[str, Any]] = []
 
@@ -208,7 +211,7 @@ def test_cli_build_map_jobs_and_scheduler(tmp_path: Path, monkeypatch: pytest.Mo
         calls.append(kw)
         return SimpleNamespace(map_id="m")
 
-    monkeypatch.setattr(core.mapbuild, "build_map", fake_build)
+    monkeypatch.setattr(core.build.mapbuild, "build_map", fake_build)
     monkeypatch.delenv("SCANLOC_DASK_SCHEDULER", raising=False)
     args = ["build-map", str(tmp_path / "scene"), "--out", str(tmp_path / "m")]
     assert cli.main(args) == 0

@@ -92,6 +92,7 @@ def test_uniform_cloud_has_no_sift_keypoints() -> None:
     assert out.descriptors.shape == (0, 32)
 
 
+@pytest.mark.slow
 def test_sift3d_is_repeatable_under_rigid_motion() -> None:
     xyz, rgb, _ = blob_plane(seed=1)
     kp0, _, _ = f3.detect_keypoints(xyz, rgb, CFG)
@@ -119,6 +120,7 @@ def noise_plane(seed: int = 0, size: float = 0.5) -> tuple[np.ndarray, np.ndarra
     return np.column_stack([g, np.zeros(len(g))]), rgb
 
 
+@pytest.mark.slow
 def test_scale_space_tiling_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
     xyz, rgb, _ = blob_plane(seed=5, size=0.4)
     R, _ = random_motion(5)
@@ -133,7 +135,7 @@ def test_scale_space_tiling_is_exact(monkeypatch: pytest.MonkeyPatch) -> None:
 def _rift(xyz: np.ndarray, rgb: np.ndarray, kp: np.ndarray) -> np.ndarray:
     """RIFT at kp as extract_3d computes it: voxelised cloud, PCA normals."""
     vx, inten = scalespace.voxelize(xyz, rgb, VOXEL)
-    normals, _ = f3._normals_curvature(vx, CFG["normal_radius"])
+    normals, _ = f3.normals_curvature(vx, CFG["normal_radius"])
     return f3.describe_rift(vx, inten, normals, kp, CFG)
 
 
@@ -159,7 +161,7 @@ def test_rift_is_rotation_invariant(kind: str) -> None:
 def test_rift_is_exactly_invariant_without_resampling() -> None:
     xyz, rgb = noise_plane(seed=3, size=0.3)
     vx, inten = scalespace.voxelize(xyz, rgb, VOXEL)
-    normals, _ = f3._normals_curvature(vx, CFG["normal_radius"])
+    normals, _ = f3.normals_curvature(vx, CFG["normal_radius"])
     kp = vx[::997]
     R, t = random_motion(11)
     d0 = f3.describe_rift(vx, inten, normals, kp, CFG)
@@ -167,6 +169,7 @@ def test_rift_is_exactly_invariant_without_resampling() -> None:
     np.testing.assert_allclose(d0, d1, atol=1e-4)  # flipped normals: the sign is irrelevant
 
 
+@pytest.mark.slow
 def test_rift_survives_resampling_of_a_rotated_cloud() -> None:
     xyz, rgb, _ = blob_plane(seed=4, size=0.5, uniform_from=0.5)
     k0 = f3.extract_3d(xyz, rgb, CFG)

@@ -12,6 +12,8 @@ from core.features import features3d as f3
 from core.features import tiles
 from tests.core.features.test_features3d import CFG, blob_plane
 
+pytestmark = pytest.mark.slow  # 3D features of clouds tile by tile: ~20 s
+
 # one octave keeps the margin (the scale space's cascaded blur reach) at 0.25 m
 ONE_OCTAVE: dict[str, Any] = {**CFG, "sift3d": {**CFG["sift3d"], "n_octaves": 1}}
 
@@ -67,7 +69,7 @@ def test_cap_and_config_option_and_harris() -> None:
     whole = f3.extract_3d(xyz, rgb, capped)
     assert len(whole) == 10
     stages: list[str] = []
-    via_cfg = f3.extract_3d(xyz, rgb, {**capped, "tile_m": 0.4},
+    via_cfg = tiles.extract(xyz, rgb, {**capped, "tile_m": 0.4},
                             progress=lambda s, _f: stages.append(s))
     _same(whole, via_cfg)  # the global cap is applied after merging, as untiled
     assert stages[0].startswith("tile 1/")
@@ -114,7 +116,7 @@ def test_tiles_on_worker_processes_are_the_same() -> None:
     whole = f3.extract_3d(xyz, rgb, ONE_OCTAVE)
     seen: list[str] = []
     with Parallel(jobs=2) as par:
-        cut = f3.extract_3d(xyz, rgb, ONE_OCTAVE | {"tile_m": 0.26}, par=par,
+        cut = tiles.extract(xyz, rgb, ONE_OCTAVE | {"tile_m": 0.26}, par=par,
                             progress=lambda stage, frac: seen.append(stage))
     _same(whole, cut)
     n = int(seen[0].split("/")[1])

@@ -19,11 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+from core.datasets.synthetic import make_demo_scene
 from core.errors import SceneFormatError
 from core.geometry import Pose
 from core.io.clouds import PointCloud, grey_from_intensity, read_cloud
 from core.io.scenes import load_image, read_scene, write_cloud
-from core.synthetic import make_demo_scene
 
 Q = 2.0**-16  # coordinate quantum: exact in float32 (|x| < 256 m) and in LAS at this scale
 GEO = np.array([500000.0, 4000000.0, 100.0])  # a UTM-like offset, metres
@@ -366,10 +366,11 @@ BUILD: dict[str, Any] = {
 }
 
 
+@pytest.mark.slow
 def test_maps_from_ply_pcd_las_e57_agree(demo_scene, tmp_path):
-    from core.io.mapio import load_map
-    from core.localize import localize_image
-    from core.mapbuild import build_map
+    from core.build.mapbuild import build_map
+    from core.map.mapio import load_map
+    from core.query.localize import localize_image
 
     results: dict[str, tuple[np.ndarray, list[Pose | None]]] = {}
     queries = read_scene(demo_scene).split("query")
@@ -396,15 +397,16 @@ def test_maps_from_ply_pcd_las_e57_agree(demo_scene, tmp_path):
                 assert np.abs(p.R - r.R).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_georeferenced_map_answers_in_the_scans_frame(demo_scene, tmp_path):
     """A map built from a scene shifted by GEO localizes its queries in the shifted (scan)
     frame: camera centres near 500 km / 4000 km, priors given in that frame, evaluate scoring
     as for the unshifted scene."""
-    from core.evaluate import evaluate
-    from core.io.mapio import load_map
-    from core.localize import localize_image
-    from core.mapbuild import build_map
-    from core.prior import PosePrior
+    from core.build.mapbuild import build_map
+    from core.eval.evaluate import evaluate
+    from core.map.mapio import load_map
+    from core.pose.prior import PosePrior
+    from core.query.localize import localize_image
 
     dst = tmp_path / "geo"
     geo_scene(demo_scene, dst)

@@ -13,7 +13,8 @@ from core.matching.binnedforest import (
     column_bins,
     split_edges,
 )
-from core.matching.matcher import _fbeta, train_matcher
+from core.matching.estimators import fbeta
+from core.matching.matcher import train_matcher
 from core.matching.trees import TreeEnsemble
 
 
@@ -54,8 +55,8 @@ def test_forest_fits_as_well_as_scikit_learns() -> None:
     kw = {"max_leaf_nodes": 256, "class_weight": {0: 1.0, 1: 2.0}, "max_features": "sqrt"}
     exact = RandomForestClassifier(20, random_state=0, **kw).fit(X[tr], y[tr])
     binned = BinnedForestClassifier(20, 255, 2.0, "sqrt", 1, seed=0).fit(X[tr], y[tr])
-    f_exact = _fbeta(y[va], exact.predict_proba(X[va])[:, 1] > 0.5, 0.5)[0]
-    f_binned = _fbeta(y[va], binned.predict_proba(X[va])[:, 1] > 0.5, 0.5)[0]
+    f_exact = fbeta(y[va], exact.predict_proba(X[va])[:, 1] > 0.5, 0.5)[0]
+    f_binned = fbeta(y[va], binned.predict_proba(X[va])[:, 1] > 0.5, 0.5)[0]
     assert f_binned > f_exact - 0.02, (f_binned, f_exact)
     # class weight 2 draws positives twice as often into the bootstrap (scikit-learn >= 1.6)
     w = binned.estimators_[0].tree_.value[0, 0]
@@ -126,7 +127,7 @@ def test_matcher_with_binned_forest() -> None:
         assert m.fine.roots.shape == (m.report["fine"]["n_trees"],)
         i = np.arange(2000)
         p = m.fine.predict_pairs(X[:2000, :10], X[:2000, 10:], i, i)
-        assert _fbeta(y[:2000], p > 0.5, 0.5)[0] > 0.5
+        assert fbeta(y[:2000], p > 0.5, 0.5)[0] > 0.5
 
 
 def test_more_codes_for_the_scan_descriptor_columns() -> None:
@@ -141,7 +142,7 @@ def test_more_codes_for_the_scan_descriptor_columns() -> None:
         assert np.array_equal(b.codes[:, j], np.searchsorted(b.edges[j], X[:, j]))
     m = BinnedForestClassifier(4, 255, 2.0, "sqrt", 1, seed=0, bins=(256, 1024),
                                dim2d=10).fit(X, y)
-    assert _fbeta(y, m.predict_proba(X)[:, 1] > 0.5, 0.5)[0] > 0.6
+    assert fbeta(y, m.predict_proba(X)[:, 1] > 0.5, 0.5)[0] > 0.6
     # the scan columns' thresholds come from their 1,023 edges, most of them not among 255
     coarse = Binning.of(X, 0).edges
     fine_only = []

@@ -7,10 +7,10 @@ import pytest
 from sklearn.ensemble import RandomForestClassifier
 from sklearn.tree import DecisionTreeClassifier
 
+from core.build.presets import build_config
 from core.errors import InvalidInputError
 from core.matching import search
 from core.matching.matcher import train_matcher
-from core.presets import build_config
 
 GRID: dict[str, Any] = {
     "grid_max_samples": 6000, "fit_max_samples": 6000,
@@ -144,6 +144,7 @@ def test_integral_json_numbers_are_integers() -> None:
     assert cfg["matcher"]["halving"]["min_rows"] == 130
 
 
+@pytest.mark.slow
 def test_halving_on_worker_processes_is_the_same(both: dict[str, Any]) -> None:
     from core.parallel import Parallel
 

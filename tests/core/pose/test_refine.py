@@ -6,12 +6,12 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 
+from core.datasets.synthetic import look_pose
 from core.errors import InvalidInputError
-from core.features.lift import LiftedFeatures, quantize
+from core.features.lifted import LiftedFeatures, quantize
 from core.geometry import Camera, Pose, project
 from core.metrics import pose_errors
 from core.pose.refine import msac_cost, nearest_views, refine_pose
-from core.synthetic import look_pose
 
 CAM = Camera(500.0, 500.0, 319.5, 239.5, 640, 480)
 

@@ -1,1 +1,0 @@
-"""Importers that write scene directories from other datasets."""
