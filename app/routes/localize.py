@@ -63,9 +63,10 @@ router = APIRouter(tags=["localize"], route_class=AdmittedRoute)
 
 Focal = Annotated[float | None, Form(
     gt=0, allow_inf_nan=False, json_schema_extra=not_null,
-    description="focal length, pixels; fx and fy together, or neither for the JPEG's EXIF "
-                "focal length (FocalLengthIn35mmFilm, or FocalLength with "
-                "FocalPlaneXResolution; 422 when it has none)")]
+    description="focal length, pixels of the image as sent, within 0.05 to 50 times its "
+                "longer side and fx / fy within a factor 2 (422 otherwise); fx and fy together, "
+                "or neither for the JPEG's EXIF focal length (FocalLengthIn35mmFilm, or "
+                "FocalLength with FocalPlaneXResolution; 422 when it has none)")]
 Size = Annotated[int | None, Form(gt=0, description="if given, must equal the decoded image's",
                                   json_schema_extra=not_null)]
 # -0.5 <= c <= size - 0.5 (the image's edges; pixel centres at integers), checked after decoding
@@ -123,15 +124,23 @@ PriorForm = Annotated[str | None, Form(
                 'image that contradicts it gets success false (422 for an invalid prior)')]
 
 
+def _no_constant(name: str) -> float:
+    raise InvalidFieldError(f"prior holds {name}, which is not JSON (numbers must be finite)",
+                            field="prior")
+
+
 def parse_prior(text: str | None) -> PosePrior | None:
     """The ``prior`` form field as a PosePrior (None when absent or empty); 422 otherwise."""
     if text is None or not text.strip():
         return None
     try:
-        doc = json.loads(text)
+        doc = json.loads(text, parse_constant=_no_constant)
     except json.JSONDecodeError as e:
         raise InvalidFieldError(f"prior is not valid JSON: {e.msg} at character {e.pos}",
                                 field="prior") from e
+    except RecursionError as e:
+        raise InvalidFieldError("prior is nested too deeply to be a prior (a flat JSON object "
+                                "of numbers and lists of numbers)", field="prior") from e
     if not isinstance(doc, dict):
         raise InvalidFieldError("prior must be a JSON object", field="prior")
     try:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, TypeGuard
+from typing import Any, TypeGuard, cast
 
 import numpy as np
 
@@ -38,6 +38,19 @@ def _is_number(v: object) -> TypeGuard[float]:
         v, bool | np.bool_)
 
 
+# the largest coordinate or radius a prior may name, metres: beyond any site (a UTM northing is
+# < 1e7 m), and small enough that distances and projections stay finite
+MAX_COORD_M = 1e8
+
+
+def _as_float(v: float) -> float:
+    """float(v); inf for an integer too large for a float (JSON allows any length)."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
+
+
 def _vector(key: str, value: object) -> np.ndarray | None:
     """``value`` as a read-only float64 (n,) array (unit length except ``position``), or raise."""
     if value is None:
@@ -48,10 +61,16 @@ def _vector(key: str, value: object) -> np.ndarray | None:
     else:
         ok = isinstance(value, list | tuple) and len(value) == n and all(map(_is_number, value))
     if not ok:
-        raise _error(key, f"must be a list of {n} numbers, got {value!r}")
-    arr = np.array(value, dtype=np.float64)
+        raise _error(key, f"must be a list of {n} numbers, got {_short(value)}")
+    if isinstance(value, np.ndarray):
+        arr = np.array(value, dtype=np.float64)
+    else:
+        arr = np.array([_as_float(v) for v in cast("list[float]", value)], dtype=np.float64)
     if not np.all(np.isfinite(arr)):
         raise _error(key, f"must be finite (no NaN or infinity), got {arr.tolist()}")
+    if key == "position" and not np.all(np.abs(arr) <= MAX_COORD_M):
+        raise _error(key, f"must lie within {MAX_COORD_M:g} m of the map's origin, got "
+                          f"{arr.tolist()}")
     if key != "position":
         norm = float(np.linalg.norm(arr))
         if not norm > _MIN_NORM:
@@ -61,10 +80,16 @@ def _vector(key: str, value: object) -> np.ndarray | None:
     return arr
 
 
+def _short(value: object) -> str:
+    """repr of a value in an error message, cut to 60 characters (an integer of 400 digits)."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _scalar(key: str, value: object, upper: float) -> float:
     """``value`` as a finite float in (0, upper], or raise."""
-    if not _is_number(value) or not math.isfinite(float(value)):
-        raise _error(key, f"must be a finite number, got {value!r}")
+    if not _is_number(value) or not math.isfinite(_as_float(value)):
+        raise _error(key, f"must be a finite number, got {_short(value)}")
     v = float(value)
     if not 0.0 < v <= upper:
         raise _error(key, f"must be in (0, {upper:g}], got {v:g}" if math.isfinite(upper)
@@ -105,7 +130,7 @@ class PosePrior:
         for key in _LENGTHS:
             object.__setattr__(self, key, _vector(key, getattr(self, key)))
         if self.radius_m is not None:
-            object.__setattr__(self, "radius_m", _scalar("radius_m", self.radius_m, math.inf))
+            object.__setattr__(self, "radius_m", _scalar("radius_m", self.radius_m, MAX_COORD_M))
         for key in ("rotation_tolerance_deg", "gravity_tolerance_deg"):
             object.__setattr__(self, key, _scalar(key, getattr(self, key), 180.0))
         for a, b in (("position", "radius_m"), ("radius_m", "position"),

@@ -41,6 +41,11 @@ MODES: tuple[Mode, ...] = ("exact", "approximate", "unknown")
 # main camera, about 64 degrees across the longer side; only the scale the photo is matched at
 # depends on it, the focal length itself is estimated with the pose
 GUESS_F_OVER_SIDE = 0.8
+# a focal length (px) outside these multiples of the image's longer side is refused: fields of
+# view across the longer side from ~174 deg (0.05) down to ~1.1 deg (50), beyond any phone,
+# webcam or survey camera; and fx / fy (pixel aspect) within FOCAL_ASPECT of 1
+FOCAL_OVER_SIDE = (0.05, 50.0)
+FOCAL_ASPECT = 2.0
 # an EXIF focal length whose horizontal field of view (long side) is outside 1-170 degrees
 # is not believed
 _MIN_F_OVER_SIDE = 0.5 / math.tan(math.radians(85.0))
@@ -157,6 +162,25 @@ def check_pairs(fx: float | None, fy: float | None, cx: float | None,
                    " (or neither, for the image centre)"), field=missing)
 
 
+def check_focal(fx: float, fy: float, width: int, height: int) -> None:
+    """InvalidInputError (field 'fx') unless fx, fy (px) are plausible for a ``width`` x
+    ``height`` image: each within ``FOCAL_OVER_SIDE`` times its longer side, fx / fy within
+    ``FOCAL_ASPECT`` of 1."""
+    side = max(width, height)
+    lo, hi = FOCAL_OVER_SIDE[0] * side, FOCAL_OVER_SIDE[1] * side
+    for name, f in (("fx", fx), ("fy", fy)):
+        if not (math.isfinite(f) and lo <= f <= hi):
+            raise InvalidInputError(
+                f"{name} = {f:g} px is not a focal length of a {width} x {height} image: it "
+                f"must be within [{lo:g}, {hi:g}] px ({FOCAL_OVER_SIDE[0]:g} to "
+                f"{FOCAL_OVER_SIDE[1]:g} times the longer side; fx, fy are in pixels of the "
+                "image as sent)", field=name)
+    if not 1.0 / FOCAL_ASPECT <= fx / fy <= FOCAL_ASPECT:
+        raise InvalidInputError(f"fx / fy = {fx / fy:.3g}: pixels that far from square are "
+                                f"not a camera (fx and fy within a factor {FOCAL_ASPECT:g})",
+                                field="fy")
+
+
 def displayed_size(width: int, height: int, exif: ExifCamera) -> tuple[int, int]:
     """The displayed size of a JPEG whose stored pixels are ``width`` x ``height``: EXIF
     orientations 5-8 turn the image by 90 degrees (decoders apply the orientation)."""
@@ -187,7 +211,8 @@ def resolve_query_camera(width: int, height: int, fx: float | None = None,
     "exact" for the caller's fx, fy, "approximate" for an EXIF focal length and "unknown"
     when there is neither, with a guessed focal length (``GUESS_F_OVER_SIDE`` times the
     longer side, source "guess"). InvalidInputError (field 'fx') for "exact" or
-    "approximate" without a focal length, (field 'intrinsics') for an unknown mode."""
+    "approximate" without a focal length or for an implausible one (``check_focal``), (field
+    'intrinsics') for an unknown mode."""
     if mode is not None:
         check_mode(mode)
     check_pairs(fx, fy, cx, cy)
@@ -205,6 +230,8 @@ def resolve_query_camera(width: int, height: int, fx: float | None = None,
     if mode is None:
         mode = "exact" if source == "request" else "unknown" if source == "guess" \
             else "approximate"
+    if source == "request":
+        check_focal(float(fx), float(fy), width, height)
     if cx is None or cy is None:
         cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
     return Intrinsics(Camera(float(fx), float(fy), float(cx), float(cy), width, height),

@@ -272,3 +272,32 @@ async def test_405_names_every_method_of_the_path(models: Path) -> None:
                 assert_error(r, 405, "method_not_allowed")
                 allowed = {m.strip() for m in r.headers["allow"].split(",")}
                 assert allowed - {"HEAD"} == declared, (method, path, r.headers["allow"])
+
+
+# issue 33 item 4: unauthenticated 500s found by the probe, each now a 422 naming its field
+PROBE_REPROS = [
+    ({"prior": '{"position": [0, 0, 0], "radius_m": 1' + "0" * 400 + "}"}, "prior.radius_m"),
+    ({"prior": '{"position": [1' + "0" * 400 + ', 0, 0], "radius_m": 1}'}, "prior.position"),
+    ({"prior": '{"position": [1e300, 0, 0], "radius_m": 1}'}, "prior.position"),
+    ({"prior": '{"rotation_wxyz": [1, 0, 0, 0], "rotation_tolerance_deg": 1' + "0" * 400 + "}"},
+     "prior.rotation_tolerance_deg"),
+    ({"prior": "[" * 1999}, "prior"),
+    ({"prior": '{"position": [NaN, 0, 0], "radius_m": 1}'}, "prior"),
+    ({"fx": "5e-324", "fy": "5e-324", "dist": "0.1,0,0,0"}, "fx"),
+    ({"fx": "1.3e308", "fy": "1.3e308",
+      "prior": '{"position": [0, 0, 0], "radius_m": 1}'}, "fx"),
+    ({"fx": "1e12", "fy": "1e12"}, "fx"),
+    ({"fx": "525", "fy": "2000"}, "fy"),
+]
+
+
+@pytest.mark.parametrize(("fields", "field"), PROBE_REPROS)
+async def test_probe_repros_are_422_naming_the_field(models: Path, demo: Demo,
+                                                     fields: dict[str, str], field: str) -> None:
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form(**fields),
+                         params={"render": "true"})
+    err = assert_error(r, 422)
+    assert err["details"]["field"] == field, err
+    assert len(err["message"]) < 400

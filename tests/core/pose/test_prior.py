@@ -395,3 +395,18 @@ def test_final_pose_is_checked_against_the_prior(monkeypatch: pytest.MonkeyPatch
     assert estimate_pose(uv, X, CAM, cfg) is not None
     assert estimate_pose(uv, X, CAM, cfg, pose_prior=_near(gt, [0.5, 0.0, 0.0])) is not None
     assert estimate_pose(uv, X, CAM, cfg, pose_prior=_near(gt, [1.5, 0.0, 0.0])) is None
+
+
+@pytest.mark.parametrize(("doc", "field"), [
+    ({"position": [0, 0, 0], "radius_m": 10 ** 400}, "prior.radius_m"),
+    ({"position": [10 ** 400, 0, 0], "radius_m": 1}, "prior.position"),
+    ({"position": [1e300, 0, 0], "radius_m": 1}, "prior.position"),
+    ({"position": [0, 0, 0], "radius_m": 1e300}, "prior.radius_m"),
+    ({"rotation_wxyz": [1, 0, 0, 0], "rotation_tolerance_deg": 10 ** 400},
+     "prior.rotation_tolerance_deg")])
+def test_huge_numbers_are_refused_not_overflowed(doc: dict, field: str) -> None:
+    """Issue 33 item 4: a JSON integer of 400 digits raised OverflowError (a 500)."""
+    with pytest.raises(InvalidInputError) as e:
+        PosePrior.from_mapping(doc)
+    assert e.value.details["field"] == field
+    assert len(e.value.message) < 200
