@@ -11,12 +11,10 @@ from dataclasses import dataclass
 from app.errors import PayloadTooLargeError, UnsupportedMediaTypeError
 from core.errors import ImageDecodeError
 from core.io.exif import JpegStructureError, jpeg_segments
+from core.io.images import PNG_MAGIC, SOF_MARKERS
 
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _OTHER_FORMATS = {b"GIF8": "gif", b"BM": "bmp", b"II*\x00": "tiff", b"MM\x00*": "tiff",
                   b"RIFF": "webp/riff", b"\x00\x00\x00\x0cjP": "jpeg2000", b"%PDF": "pdf"}
-# JPEG start-of-frame markers (baseline, progressive, lossless, ...); not DHT/JPG/DAC
-_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 @dataclass(frozen=True)
@@ -61,7 +59,7 @@ def _jpeg_info(data: bytes) -> tuple[int, int]:
     size = None
     try:
         for marker, pos, length in jpeg_segments(data):
-            if marker in _SOF and pos + 9 <= len(data):
+            if marker in SOF_MARKERS and pos + 9 <= len(data):
                 h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
                 size = (w, h)
             if marker == 0xDA:  # start of scan: entropy-coded data follows, ended by EOI

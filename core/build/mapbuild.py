@@ -35,7 +35,14 @@ from core.features import tiles
 from core.features.features2d import extract_2d
 from core.features.lifted import LiftedFeatures, quantize
 from core.geometry import Camera, Pose
-from core.io.scenes import PointCloud, Scene, SceneImage, decode_image, read_scene
+from core.io.scenes import (
+    PointCloud,
+    Scene,
+    SceneImage,
+    check_image_files,
+    decode_image,
+    read_scene,
+)
 from core.map.mapio import check_map_id, json_default, save_map
 from core.map.preview import make_preview
 from core.matching.candidates import CandidateIndex
@@ -355,6 +362,7 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
            par: Parallel) -> BuildReport:
     say = progress or (lambda stage, frac: None)
     train = scene.split("train")
+    check_image_files(train)  # sizes as declared, before anything is computed
     work = Path(work_dir) if work_dir else out_dir.parent / f".{out_dir.name}.work"
     work.mkdir(parents=True, exist_ok=True)
     t_all, clock = time.perf_counter(), _Stopwatch()

@@ -32,6 +32,12 @@ from core.io.clouds import (
     auto_origin,
     read_cloud,
 )
+from core.io.images import MAX_IMAGE_PIXELS, MAX_IMAGE_SIDE, header_size
+
+MAX_CAMERAS_BYTES = 64 * 1024 * 1024  # cameras.json of 100k images is ~60 MB
+ROTATION_TOLERANCE = 1e-3  # |R R^T - I| of a pose's rotation, at most (float32 round trips)
+MAX_ORIGIN_M = 1e8  # a scene origin farther than this is no place on Earth
+HEADER_BYTES = 1 << 16  # read first to find an image's size
 
 
 @dataclass(frozen=True)
@@ -119,9 +125,13 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
         K = check_array(f"images[{i}].K", rec["K"], (3, 3))
         R = check_array(f"images[{i}].R", rec["R"], (3, 3))
         t = check_array(f"images[{i}].t", rec["t"], (3,))
-        width, height = int(rec["width"]), int(rec["height"])
+        width, height = _side(i, "width", rec["width"]), _side(i, "height", rec["height"])
+        if width * height > MAX_IMAGE_PIXELS:
+            raise SceneFormatError(f"cameras.json images[{i}] declares {width} x {height} = "
+                                   f"{width * height} pixels, more than {MAX_IMAGE_PIXELS}")
         split = str(rec.get("split", "train"))
         camera = Camera.from_K(K, width, height)
+        _check_rotation(f"images[{i}].R", R)
         refs = rec.get("references") or {}
         if not isinstance(refs, dict):
             raise SceneFormatError(f"cameras.json images[{i}].references must be an object")
@@ -130,7 +140,7 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
                       for k, v in refs.items()}
     except KeyError as e:
         raise SceneFormatError(f"cameras.json images[{i}] lacks key {e}") from e
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise SceneFormatError(f"cameras.json images[{i}]: {e}") from e
     # lexical check ('..', absolute paths): a scene may symlink its images/ elsewhere
     base = Path(os.path.abspath(root))
@@ -138,6 +148,27 @@ def _parse_image(root: Path, i: int, rec: object) -> SceneImage:
     if base not in path.parents:
         raise SceneFormatError(f"images[{i}].file escapes the scene directory: {file}")
     return SceneImage(file, path, split, camera, Pose(R, t), references)
+
+
+def _side(i: int, key: str, v: object) -> int:
+    """An image side as cameras.json declares it: an integer in [1, MAX_IMAGE_SIDE]."""
+    ok = not isinstance(v, bool) and (isinstance(v, int) or (
+        isinstance(v, float) and v.is_integer())) and 1 <= v <= MAX_IMAGE_SIDE
+    if not ok:
+        raise SceneFormatError(f"cameras.json images[{i}].{key} must be an integer number of "
+                               f"pixels in [1, {MAX_IMAGE_SIDE}], got {str(v)[:40]}")
+    return int(v)  # type: ignore[call-overload]
+
+
+def _check_rotation(name: str, R: np.ndarray) -> None:
+    """SceneFormatError unless R (3, 3) is a rotation: orthonormal within ROTATION_TOLERANCE,
+    determinant +1 (a scaled, reflected or random matrix is not a pose)."""
+    err = float(np.abs(R @ R.T - np.eye(3)).max())
+    det = float(np.linalg.det(R))
+    if not (err <= ROTATION_TOLERANCE and det > 0):
+        raise SceneFormatError(
+            f"cameras.json {name} is not a rotation (|R R^T - I| = {err:.3g}, det {det:.3g}): "
+            "R must be the orthonormal cam_from_world rotation, x_cam = R @ x_world + t")
 
 
 def _shift(pose: Pose, origin: np.ndarray) -> Pose:
@@ -150,9 +181,13 @@ def _scene_origin(doc: dict[str, object], images: tuple[SceneImage, ...]) -> np.
     camera centres."""
     if "origin" in doc:
         try:
-            return check_array("cameras.json origin", doc["origin"], (3,))
-        except (InvalidInputError, TypeError) as e:
+            origin = check_array("cameras.json origin", doc["origin"], (3,))
+        except (InvalidInputError, TypeError, ValueError, OverflowError) as e:
             raise SceneFormatError(f"cameras.json origin must be [x, y, z] metres: {e}") from e
+        if not np.all(np.abs(origin) <= MAX_ORIGIN_M):
+            raise SceneFormatError(f"cameras.json origin must lie within {MAX_ORIGIN_M:g} m of "
+                                   f"the file frame's zero, got {origin.tolist()}")
+        return origin
     return auto_origin(np.array([-im.cam_from_world.R.T @ im.cam_from_world.t
                                  for im in images]))
 
@@ -165,7 +200,15 @@ def read_scene(root: str | os.PathLike[str]) -> Scene:
     if not cams.is_file():
         raise SceneFormatError(f"not a scene directory (no cameras.json): {root}")
     try:
-        doc = json.loads(cams.read_text())
+        size = cams.stat().st_size
+        if size > MAX_CAMERAS_BYTES:
+            raise SceneFormatError(f"cameras.json is {size} bytes, more than the "
+                                   f"{MAX_CAMERAS_BYTES} a scene's cameras need")
+        doc = json.loads(cams.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise SceneFormatError(f"cameras.json is not UTF-8 text (byte {e.start})") from e
+    except RecursionError as e:
+        raise SceneFormatError("cameras.json is nested too deeply to be a list of cameras") from e
     except (OSError, json.JSONDecodeError) as e:
         raise SceneFormatError(f"cameras.json is not valid JSON: {e}") from e
     recs = doc.get("images") if isinstance(doc, dict) else None
@@ -212,6 +255,28 @@ def image_record(file: str, split: str, camera: Camera, pose: Pose) -> dict[str,
         "file": file, "split": split, "width": camera.width, "height": camera.height,
         "K": camera.K.tolist(), "R": pose.R.tolist(), "t": pose.t.tolist(),
     }
+
+
+def check_image_files(images: list[SceneImage] | tuple[SceneImage, ...]) -> None:
+    """SceneFormatError unless every image file is a JPEG or PNG whose header declares the
+    width x height cameras.json gives it (read from the header: nothing is decoded)."""
+    for im in images:
+        try:
+            with open(im.path, "rb") as f:
+                head = f.read(HEADER_BYTES)
+                try:
+                    fmt, w, h = header_size(head)
+                except ImageDecodeError:
+                    fmt, w, h = header_size(head + f.read())  # a JPEG's frame after big EXIF
+        except OSError as e:
+            raise SceneFormatError(f"cannot read image {im.file}: {e}") from e
+        except ImageDecodeError as e:
+            raise SceneFormatError(f"image {im.file}: {e.message}") from e
+        if (w, h) != (im.camera.width, im.camera.height):
+            raise SceneFormatError(
+                f"image {im.file} is {w} x {h} pixels ({fmt.upper()} header) but cameras.json "
+                f"declares {im.camera.width} x {im.camera.height}: the intrinsics must be those "
+                "of the pixels in the file")
 
 
 def decode_image(data: bytes) -> np.ndarray:

@@ -71,3 +71,20 @@ def test_unusable_cloud_options_are_refused_at_once(tmp_path: Path,
                                                     cloud: dict[str, Any]) -> None:
     with pytest.raises(InvalidInputError, match=r"config\.cloud\."):
         build_map(tmp_path / "no-scene", tmp_path / "m", overrides={"cloud": cloud})
+
+
+def test_declared_image_size_is_checked_before_anything_is_computed(tmp_path: Path) -> None:
+    """Issue 33 item 3: a training image smaller than cameras.json declares failed late."""
+    import json
+
+    from core.errors import SceneFormatError
+    from tests.core.io.test_scenes import make
+
+    make(tmp_path / "s")
+    cams = tmp_path / "s" / "cameras.json"
+    doc = json.loads(cams.read_text())
+    doc["images"][0].update(width=3200, height=2400)
+    cams.write_text(json.dumps(doc))
+    with pytest.raises(SceneFormatError, match="declares 3200 x 2400"):
+        build_map(tmp_path / "s", tmp_path / "m", preset="fast")
+    assert not (tmp_path / "m").exists()

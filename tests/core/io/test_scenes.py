@@ -57,3 +57,63 @@ def test_decode_errors():
         decode_image(b"")
     with pytest.raises(ImageDecodeError):
         decode_image(b"not an image at all")
+
+
+def _edit(root, fn):
+    doc = json.loads((root / "cameras.json").read_text())
+    fn(doc)
+    (root / "cameras.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(("edit", "match"), [
+    (lambda d: d["images"][0].update(R=(2 * np.eye(3)).tolist()), "not a rotation"),
+    (lambda d: d["images"][0].update(R=np.diag([1.0, 1.0, -1.0]).tolist()), "not a rotation"),
+    (lambda d: d["images"][0].update(
+        R=np.random.default_rng(0).normal(size=(3, 3)).tolist()), "not a rotation"),
+    (lambda d: d["images"][0].update(width=12000, height=12000), "pixels, more than"),
+    (lambda d: d["images"][0].update(width=0), "width must be an integer"),
+    (lambda d: d["images"][0].update(height=2.5), "height must be an integer"),
+    (lambda d: d["images"][0].update(width=10 ** 400), "width must be an integer"),
+    (lambda d: d.update(origin=[1e308, 0, 0]), "origin must lie within"),
+    (lambda d: d.update(origin=[10 ** 400, 0, 0]), "origin must be"),
+])
+def test_impossible_cameras_are_refused(tmp_path, edit, match):
+    """Issue 33 items 3, 5: poses that are no rotation built maps; a width of 1e400, an origin
+    of 1e308 answered 500s."""
+    make(tmp_path / "s")
+    _edit(tmp_path / "s", edit)
+    with pytest.raises(SceneFormatError, match=match):
+        read_scene(tmp_path / "s")
+
+
+def test_width_of_1e400_is_refused(tmp_path):
+    make(tmp_path / "s")
+    text = (tmp_path / "s" / "cameras.json").read_text().replace('"width": 4', '"width": 1e400')
+    (tmp_path / "s" / "cameras.json").write_text(text)
+    with pytest.raises(SceneFormatError, match="width must be an integer"):
+        read_scene(tmp_path / "s")
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (b'{"images": [' + b"\xff\xfe" + b"]}", "not UTF-8"),
+    (b'{"images": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "nested too deeply"),
+])
+def test_unreadable_cameras_json_is_a_scene_error(tmp_path, content, match):
+    make(tmp_path / "s")
+    (tmp_path / "s" / "cameras.json").write_bytes(content)
+    with pytest.raises(SceneFormatError, match=match):
+        read_scene(tmp_path / "s")
+
+
+def test_declared_size_must_match_the_file(tmp_path):
+    """Issue 33 item 3: 3200 x 2400 declared for a 320 x 240 image ran for 674 s."""
+    from core.io.scenes import check_image_files
+
+    make(tmp_path / "s")
+    check_image_files(read_scene(tmp_path / "s").images)  # 4 x 4 as declared
+    _edit(tmp_path / "s", lambda d: d["images"][0].update(width=40, height=40))
+    with pytest.raises(SceneFormatError, match=r"is 4 x 4 pixels \(PNG header\) but cameras"):
+        check_image_files(read_scene(tmp_path / "s").images)
+    (tmp_path / "s" / "images" / "a.png").write_bytes(b"GIF89a" + b"\0" * 50)
+    with pytest.raises(SceneFormatError, match="not a JPEG or PNG"):
+        check_image_files(read_scene(tmp_path / "s").images)
