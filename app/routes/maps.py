@@ -252,6 +252,9 @@ async def create_map(request: Request, response: Response, state: State) -> JobI
             raw = await request.json()
         except ValueError as e:
             raise InvalidInputError(f"request body is not valid JSON: {e}") from e
+        except RecursionError as e:
+            raise InvalidInputError("request body is nested too deeply to be a map request "
+                                    "(a JSON object with map_id, preset, config, ...)") from e
         if not isinstance(raw, dict):
             raise InvalidInputError("request body must be a JSON object")
         info = await _submit(state, raw, None)
@@ -274,6 +277,10 @@ async def create_map(request: Request, response: Response, state: State) -> JobI
                     fields["config"] = json.loads(fields["config"])
                 except ValueError as e:
                     raise InvalidInputError(f"config is not valid JSON: {e}",
+                                            field="config") from e
+                except RecursionError as e:
+                    raise InvalidInputError("config is nested too deeply to be a config (an "
+                                            "object of stages and their options)",
                                             field="config") from e
             else:
                 fields.pop("config", None)

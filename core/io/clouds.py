@@ -12,6 +12,7 @@ file (world) coordinates = ``xyz + origin``.
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -115,6 +116,31 @@ def _check_ply_length(path: Path, n: int) -> None:
                                f"and the file is too short for them: {path}")
 
 
+PCD_DATA = ("ascii", "binary", "binary_compressed")  # what open3d reads correctly
+_PCD_NUMBER = re.compile(rb"[-+0-9.eEnaNAinfIF \t\r\n]*")  # ascii PCD rows: numbers only
+
+
+def _check_pcd(path: Path) -> None:
+    """open3d reads a PCD whose DATA it does not know (e.g. zstd) as uninitialised memory and
+    an ASCII row with letters as zeros: refuse both before it reads (SceneFormatError)."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        data = next((ln.split() for ln in head.splitlines() if ln.split()[:1] == [b"DATA"]),
+                    None)
+        if data is None or len(data) != 2:
+            raise SceneFormatError(f"PCD header has no DATA line: {path.name}")
+        kind = data[1].decode("latin-1").lower()
+        if kind not in PCD_DATA:
+            raise SceneFormatError(f"PCD DATA {kind!r} cannot be read (one of "
+                                   f"{', '.join(PCD_DATA)}): {path.name}")
+        if kind == "ascii":
+            start = head.find(b"\n", head.find(b"DATA")) + 1
+            f.seek(start)
+            for n, row in enumerate(f, 1):
+                if not _PCD_NUMBER.fullmatch(row):
+                    raise SceneFormatError(f"PCD data row {n} is not numbers: {path.name}")
+
+
 _INTENSITY_NAMES = ("intensity", "intensities", "scalar_intensity", "reflectance",
                     "scalar_reflectance")
 
@@ -122,6 +148,8 @@ _INTENSITY_NAMES = ("intensity", "intensities", "scalar_intensity", "reflectance
 def _read_open3d(path: Path) -> RawCloud:
     import open3d as o3d  # heavy import: only where needed
 
+    if path.suffix.lower() == ".pcd":
+        _check_pcd(path)
     pcd = o3d.t.io.read_point_cloud(path)
     attrs = {k.lower(): k for k in pcd.point}
     if "positions" not in attrs:

@@ -352,3 +352,15 @@ async def test_config_sections_must_be_objects(models: Path) -> None:
         r = await c.post("/maps", headers=ADMIN, json={
             "map_id": "x", "scene_path": "s", "config": {"localize": {"two_way": False}}})
         assert_error(r, 403, "scene_path_disabled")
+
+
+async def test_deeply_nested_json_is_a_400(models: Path) -> None:
+    """Issue 33 item 5: a config of 5,000 `[` (form field or JSON body) was a 500."""
+    deep = "[" * 5000 + "]" * 5000
+    async with serve(models) as (_, c):
+        r = await c.post("/maps", headers=ADMIN, data={"map_id": "x", "config": deep},
+                         files={"archive": ("s.tgz", b"x", "application/gzip")})
+        assert assert_error(r, 400, "invalid_input")["details"]["field"] == "config"
+        r = await c.post("/maps", headers={**ADMIN, "content-type": "application/json"},
+                         content='{"map_id": "x", "config": ' + deep + "}")
+        assert "nested too deeply" in assert_error(r, 400, "invalid_input")["message"]

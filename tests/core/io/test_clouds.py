@@ -429,3 +429,26 @@ def test_georeferenced_map_answers_in_the_scans_frame(demo_scene, tmp_path):
     assert not localize_image(m, load_image(q.path), q.camera, prior=far).success
     summary = evaluate(m, dst)["summary"]
     assert summary["median_position_m"] < 0.03
+
+
+def _ascii_pcd(rows: list[str], data: str = "ascii") -> bytes:
+    head = ("# .PCD v0.7\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+            "COUNT 1 1 1 1\n"
+            f"WIDTH {len(rows)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(rows)}\n"
+            f"DATA {data}\n")
+    return (head + "\n".join(rows) + "\n").encode()
+
+
+def test_pcd_open3d_would_misread_is_refused(tmp_path: Path) -> None:
+    """Issue 33 item 5: open3d read `DATA zstd` as uninitialised memory and an ASCII row with
+    letters as a point at the origin."""
+    good = tmp_path / "good.pcd"
+    good.write_bytes(_ascii_pcd(["1 2 3 10", "4.5 -6e-1 7 20", "+1E2 0 0 30"]))
+    assert np.allclose(read_cloud(good).xyz, [[1, 2, 3], [4.5, -0.6, 7], [100, 0, 0]])
+    for name, content, match in (
+            ("z.pcd", _ascii_pcd(["1 2 3 4"], data="zstd"), "DATA 'zstd' cannot be read"),
+            ("l.pcd", _ascii_pcd(["1 2 3 4", "a b c d"]), "row 2 is not numbers"),
+            ("n.pcd", b"# .PCD v0.7\nVERSION 0.7\nPOINTS 1\n", "no DATA line")):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(SceneFormatError, match=match):
+            read_cloud(tmp_path / name)
