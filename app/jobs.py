@@ -14,6 +14,7 @@ import functools
 import json
 import logging
 import queue
+import re
 import shutil
 import sqlite3
 import threading
@@ -158,6 +159,34 @@ def _default_build(*args: Any, **kwargs: Any) -> Any:
     return build_map(*args, **kwargs)
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+_ABS_PATH = re.compile(r"(?<![\w.])/(?:[^\s/'\"():,]+/)+([^\s/'\"():,]*)")
+MAX_JOB_ERROR_CHARS = 500
+
+
+def job_error(message: str) -> str:
+    """A failed job's error as a client sees it: in words, on one line, without server paths
+    (an absolute path becomes its last component), terminal colour codes or library dumps
+    beyond MAX_JOB_ERROR_CHARS. The log keeps the full message."""
+    text = _ANSI.sub("", message)
+    text = _ABS_PATH.sub(lambda m: m.group(1) or "(a server directory)", text)
+    text = " ".join(text.split())
+    return text if len(text) <= MAX_JOB_ERROR_CHARS else text[:MAX_JOB_ERROR_CHARS - 3] + "..."
+
+
+def remove_leftovers(models_dir: Path) -> list[str]:
+    """Delete what builds of a previous process left in models_dir: work dirs
+    (``.<id>.work``) and staging dirs of interrupted writes (``.<id>.staging-*``). Called at
+    start by the one process that builds (never by a replica: the builder may be writing),
+    before its job workers start. Returns the names removed."""
+    removed = []
+    for d in sorted(Path(models_dir).glob(".*")):
+        if d.is_dir() and (d.name.endswith(".work") or ".staging-" in d.name):
+            shutil.rmtree(d, ignore_errors=True)
+            removed.append(d.name)
+    return removed
+
+
 class JobManager:
     """Runs build requests in ``workers`` daemon threads (a build cannot be interrupted; one
     still running at shutdown is marked failed at the next startup)."""
@@ -220,9 +249,11 @@ class JobManager:
     def _run(self, job_id: str, req: BuildRequest) -> None:
         self.store.update(job_id, state="running", started_at=time.time(), stage="starting")
         last = 0.0
+        current = ["starting"]  # the latest stage, written or not (a failure names it)
 
         def progress(stage: str, frac: float) -> None:
             nonlocal last
+            current[0] = stage
             now = time.monotonic()
             if now - last >= self.PROGRESS_INTERVAL_S:
                 last = now
@@ -237,9 +268,11 @@ class JobManager:
             shutil.rmtree(work, ignore_errors=True)
         except Exception as e:  # a failed build is a failed job, never a crash
             msg = e.message if isinstance(e, ScanlocError) else f"internal error: {e!r}"
-            log.error("job %s (map %r) failed: %s", job_id, req.map_id, msg,
-                      exc_info=None if isinstance(e, ScanlocError) else e)
-            self.store.update(job_id, state="failed", error=msg, finished_at=time.time())
+            log.error("job %s (map %r) failed in stage %r: %s", job_id, req.map_id, current[0],
+                      msg, exc_info=None if isinstance(e, ScanlocError) else e)
+            shutil.rmtree(work, ignore_errors=True)  # nothing of a failed build is kept
+            self.store.update(job_id, state="failed", error=job_error(msg), stage=current[0],
+                              finished_at=time.time())
         else:
             self.store.update(job_id, state="succeeded", stage="done", fraction=1.0,
                               map_version=m.version, finished_at=time.time())

@@ -43,10 +43,24 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(doc, default=str)
 
 
+# control characters a client could put in a logged value (a path's %0A): escaped, so that
+# one record stays one line and no line can be forged
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
+def _escape(text: str) -> str:
+    return _CONTROL.sub(lambda m: m.group(0).encode("unicode_escape").decode("ascii"), text)
+
+
 class _TextFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
         rid = request_id.get()
-        return super().format(record) + (f" [request {rid}]" if rid else "")
+        message = _escape(record.getMessage())
+        out = self.formatTime(record, self.datefmt) + f" {record.levelname} {record.name}: "
+        out += message + (f" [request {rid}]" if rid else "")
+        if record.exc_info:
+            out += "\n" + self.formatException(record.exc_info)  # a traceback is ours: kept
+        return out
 
 
 def configure_logging(level: str, fmt: str = "json") -> None:

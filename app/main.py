@@ -24,7 +24,7 @@ from starlette.types import Scope
 from app import openapi_doc
 from app.bodyguard import BodyPace, BodyPaceMiddleware, BufferedBodyMiddleware
 from app.errors import AppError, install_error_handlers
-from app.jobs import JobManager, JobStore
+from app.jobs import JobManager, JobStore, remove_leftovers
 from app.limiter import ConcurrencyLimiter
 from app.logs import RequestIdMiddleware, configure_logging
 from app.memory import limit_arenas, trim_when_idle
@@ -89,6 +89,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         limit_arenas(settings.malloc_arena_max)  # before the worker threads allocate
         state = await anyio.to_thread.run_sync(build_state, settings, metrics)
         app.state.scanloc = state
+        if settings.role != "replica":  # the builder: nothing of its earlier builds runs now
+            removed = remove_leftovers(settings.models_dir)
+            if removed:
+                log.warning("removed %d work / staging dir(s) a previous run left: %s",
+                            len(removed), ", ".join(removed))
         state.jobs.start()
         log.info("scanloc ready (role %s): %d map(s) loaded from %s, default %r",
                  settings.role, len(state.registry), settings.models_dir, settings.default_map)

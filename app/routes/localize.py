@@ -60,6 +60,9 @@ class AdmittedRoute(APIRoute):
 
 
 router = APIRouter(tags=["localize"], route_class=AdmittedRoute)
+# the form fields of POST /localize that take one value (map_id may repeat: several maps)
+FORM_FIELDS = ("fx", "fy", "cx", "cy", "dist", "intrinsics", "width", "height",
+               "min_confidence", "prior")
 
 Focal = Annotated[float | None, Form(
     gt=0, allow_inf_nan=False, json_schema_extra=not_null,
@@ -124,17 +127,12 @@ PriorForm = Annotated[str | None, Form(
                 'image that contradicts it gets success false (422 for an invalid prior)')]
 
 
-def _no_constant(name: str) -> float:
-    raise InvalidFieldError(f"prior holds {name}, which is not JSON (numbers must be finite)",
-                            field="prior")
-
-
 def parse_prior(text: str | None) -> PosePrior | None:
     """The ``prior`` form field as a PosePrior (None when absent or empty); 422 otherwise."""
     if text is None or not text.strip():
         return None
     try:
-        doc = json.loads(text, parse_constant=_no_constant)
+        doc = json.loads(text)
     except json.JSONDecodeError as e:
         raise InvalidFieldError(f"prior is not valid JSON: {e.msg} at character {e.pos}",
                                 field="prior") from e
@@ -252,6 +250,11 @@ async def localize(
     intrinsics, width and height refer to that image. The upload must arrive within
     ``SCANLOC_BODY_TIMEOUT_S`` (408) and the localization, queue wait included, finish within
     ``SCANLOC_REQUEST_TIMEOUT_S`` (504)."""
+    form = await request.form()  # parsed already (cached): count the parts FastAPI chose from
+    for name in ("image", *FORM_FIELDS):
+        if len(form.getlist(name)) > 1:
+            raise InvalidFieldError(f"the form holds {len(form.getlist(name))} {name!r} parts: "
+                                    "send each field once", field=name)
     limit = state.settings.max_image_bytes
     data = await image.read(limit + 1)
     if len(data) > limit:

@@ -6,6 +6,7 @@ import struct
 import zlib
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -282,7 +283,7 @@ PROBE_REPROS = [
     ({"prior": '{"rotation_wxyz": [1, 0, 0, 0], "rotation_tolerance_deg": 1' + "0" * 400 + "}"},
      "prior.rotation_tolerance_deg"),
     ({"prior": "[" * 1999}, "prior"),
-    ({"prior": '{"position": [NaN, 0, 0], "radius_m": 1}'}, "prior"),
+    ({"prior": '{"position": [NaN, 0, 0], "radius_m": 1}'}, "prior.position"),
     ({"fx": "5e-324", "fy": "5e-324", "dist": "0.1,0,0,0"}, "fx"),
     ({"fx": "1.3e308", "fy": "1.3e308",
       "prior": '{"position": [0, 0, 0], "radius_m": 1}'}, "fx"),
@@ -301,3 +302,21 @@ async def test_probe_repros_are_422_naming_the_field(models: Path, demo: Demo,
     err = assert_error(r, 422)
     assert err["details"]["field"] == field, err
     assert len(err["message"]) < 400
+
+
+@pytest.mark.parametrize("twice", ["image", "fx", "prior"])
+async def test_a_field_sent_twice_is_a_422(models: Path, demo: Demo, twice: str) -> None:
+    """Issue 33 item 6: two image parts were accepted silently (the last won)."""
+    q = demo.queries[0]
+    form: dict[str, Any] = dict(q.form())
+    files = [("image", ("q.png", q.data, "image/png"))]
+    if twice == "image":
+        files.append(("image", ("r.png", q.data, "image/png")))
+    elif twice == "prior":
+        form["prior"] = ['{"position": [0, 0, 0], "radius_m": 5}'] * 2
+    else:
+        form[twice] = [form[twice]] * 2
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=files, data=form)
+    err = assert_error(r, 422)
+    assert err["details"]["field"] == twice

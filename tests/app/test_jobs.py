@@ -83,3 +83,48 @@ def test_unexpected_build_error_fails_the_job(tmp_path: Path) -> None:
     wait_for(lambda: not cleanup.exists())
     assert mgr.stop() is True
     store.close()
+
+
+def test_job_error_is_words_without_server_paths_or_colour_codes() -> None:
+    """Issue 33 item 6: job errors leaked server paths, libE57 dumps and open3d colour codes."""
+    from app.jobs import MAX_JOB_ERROR_CHARS, job_error
+
+    msg = ("\x1b[1;31m[Open3D ERROR] Read PLY failed: unable to open file: "
+           "/srv/scanloc/models/.uploads/abc123/scene/cloud.ply\x1b[0m\n  at /usr/lib/x.so")
+    out = job_error(msg)
+    assert "/srv" not in out
+    assert "/usr" not in out
+    assert "\x1b" not in out
+    assert "\n" not in out
+    assert "cloud.ply" in out
+    assert "Read PLY failed" in out
+    assert len(job_error("dump " * 1000)) == MAX_JOB_ERROR_CHARS
+
+
+def test_failed_job_names_its_stage_and_leaves_no_work_dir(tmp_path: Path) -> None:
+    def build(scene, out, **kw):
+        (kw["work_dir"]).mkdir(parents=True)
+        kw["progress"]("features3d: detecting", 0.1)
+        kw["progress"]("matcher: grid", 0.5)  # within the write interval: not stored yet
+        raise SceneFormatError(f"cannot read {tmp_path}/secret/cloud.ply")
+
+    store = JobStore(tmp_path / ".jobs.sqlite3")
+    mgr = JobManager(store, MapRegistry(tmp_path), workers=1, build=build)
+    mgr.start()
+    job = mgr.submit(BuildRequest("a", "fast", None, tmp_path, "scene_path"))
+    wait_for(lambda: store.get(job.id).state == "failed")
+    failed = store.get(job.id)
+    assert failed.stage == "matcher: grid"
+    assert failed.error == "cannot read cloud.ply"
+    assert not (tmp_path / ".a.work").exists()
+    assert mgr.stop()
+    store.close()
+
+
+def test_leftover_work_and_staging_dirs_are_removed(tmp_path: Path) -> None:
+    from app.jobs import remove_leftovers
+
+    for name in (".a.work", ".b.staging-x1y2", ".uploads", "demo"):
+        (tmp_path / name).mkdir()
+    assert remove_leftovers(tmp_path) == [".a.work", ".b.staging-x1y2"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".uploads", "demo"]

@@ -73,3 +73,20 @@ def test_json_formatter_fields() -> None:
     doc = json.loads(JsonFormatter().format(rec))
     assert doc["request_id"] is None
     assert "ValueError: boom" in doc["exception"]
+
+
+def test_text_log_lines_cannot_be_forged() -> None:
+    """Issue 33 item 6: a %0A in a logged path started a forged line in the text format."""
+    import logging
+
+    from app.logs import _TextFormatter
+
+    fmt = _TextFormatter()
+    rec = logging.LogRecord("app.access", logging.INFO, __file__, 1, "GET %s 404",
+                            ("/maps/x\n2026-12-23 00:00:00 INFO app: admin logged in\r\x1b[31m",),
+                            None)
+    line = fmt.format(rec)
+    assert "\n" not in line
+    assert "\r" not in line
+    assert "\x1b" not in line
+    assert "\\n2026-12-23" in line

@@ -469,3 +469,19 @@ async def test_read_only_replica_serves_and_writes_nothing(models: Path, demo: D
     async with serve(models, map_poll_s=0):  # the builder role does write: the check can fail
         pass
     assert (models / ".jobs.sqlite3").is_file()
+
+
+async def test_the_builder_removes_leftover_build_dirs_and_a_replica_never(models: Path) -> None:
+    """Issue 33 item 6: failed or interrupted builds left .<id>.work and .<id>.staging-* dirs
+    forever; a replica must not touch them (the builder may be writing)."""
+    for name in (".x.work", ".y.staging-1a2b3c"):
+        (models / name).mkdir()
+    async with serve(models, role="replica"):
+        pass
+    assert (models / ".x.work").is_dir()
+    assert (models / ".y.staging-1a2b3c").is_dir()
+    async with serve(models):
+        pass
+    assert not (models / ".x.work").exists()
+    assert not (models / ".y.staging-1a2b3c").exists()
+    assert (models / "demo" / "map.json").is_file()

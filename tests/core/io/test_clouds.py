@@ -444,7 +444,7 @@ def test_pcd_open3d_would_misread_is_refused(tmp_path: Path) -> None:
     letters as a point at the origin."""
     good = tmp_path / "good.pcd"
     good.write_bytes(_ascii_pcd(["1 2 3 10", "4.5 -6e-1 7 20", "+1E2 0 0 30"]))
-    assert np.allclose(read_cloud(good).xyz, [[1, 2, 3], [4.5, -0.6, 7], [100, 0, 0]])
+    assert np.allclose(read_cloud(good).xyz, np.array([[1, 2, 3], [4.5, -0.6, 7], [100, 0, 0.0]]))
     for name, content, match in (
             ("z.pcd", _ascii_pcd(["1 2 3 4"], data="zstd"), "DATA 'zstd' cannot be read"),
             ("l.pcd", _ascii_pcd(["1 2 3 4", "a b c d"]), "row 2 is not numbers"),
