@@ -24,14 +24,9 @@ class Settings(BaseSettings):
         default=None, description="key of the admin endpoints (X-API-Key); unset = disabled")
     max_image_bytes: int = Field(default=10 * MiB, gt=0, description="largest query upload")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="largest width*height")
-    # The admission limits bound the latency of an admitted request (issue 12, defect 5). A
-    # localization runs on one core (CPU time = wall time alone), so max_concurrency = the
-    # cores; an admitted request then waits for at most max_queue / max_concurrency rounds of
-    # localizations before its own: about (1 + max_queue / max_concurrency) localization
-    # times in all. max_queue = max_concurrency caps that at two (one waiting, one running)
-    # and still has the next query uploaded and queued when a core frees up; the earlier 4
-    # waiting on 2 cores meant three (bench/bench_burst.py, README "Overload and memory").
-    # Raise both together on a bigger machine.
+    # The admission limits bound the latency of an admitted request: about
+    # (1 + max_queue / max_concurrency) localization times (one runs per core); why these
+    # defaults: docs/decisions/0016. Raise both together on a bigger machine.
     max_concurrency: int = Field(default=2, ge=1,
                                  description="localizations running at once (one per core)")
     max_queue: int = Field(
@@ -118,7 +113,7 @@ class Settings(BaseSettings):
         description="every this many seconds, if localizations ended since the last look and "
                     "none is admitted, return the freed heap to the OS (malloc_trim); 0 = off")
     # Serving replicas (docker-compose.yml): several processes serve the maps of one models
-    # dir, which one builder writes (README "Docker", app/registry.py refresh).
+    # dir, which one builder writes (docs/deploy.md, app/registry.py refresh).
     role: Literal["all", "replica"] = Field(
         default="all",
         description="'all': serve and build maps (POST/DELETE /maps; writes the job database "

@@ -8,7 +8,7 @@ True matches of a query image are built exactly like the training positives, wit
 query's ground-truth pose: 3D keypoints projected into the image, Depth Block Filtering
 against the scene's cloud, one-to-one pairing with the query's SIFT keypoints within
 alpha px (at the resolution the preset localizes at). Caveat on 7-Scenes: the ground-truth
-colour poses carry a ~1 deg registration bias (see README), several pixels, comparable to
+colour poses carry a ~1 deg registration bias (docs/decisions/0019), several pixels, comparable to
 alpha, so many "true" pairs are not the same image feature and recall is understated for
 every preset alike. A stage's recall is the fraction of true matches that survive it;
 precision is the fraction of its surviving pairs that are true matches. The paper preset has

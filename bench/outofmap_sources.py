@@ -14,7 +14,7 @@ within a source. ``SOURCES`` is the registry, by name:
   is a hard case (real texture of the map, wrong geometry).
 - ``7scenes``: colour frames of 7-Scenes redkitchen (../shared/data/7scenes-redkitchen),
   available only when that directory exists; exclude it for a 7-Scenes map. Intrinsics
-  fx = fy = 525, cx = 320, cy = 240 px: the README's colour figures (585 / 320 / 240 there is
+  fx = fy = 525, cx = 320, cy = 240 px: the dataset README's colour figures (585 / 320 / 240 is
   the depth camera's K).
 - ``procedural``: non-photographs: value noise, gradients, checkerboards, text, random shapes.
 """

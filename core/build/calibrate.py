@@ -34,7 +34,7 @@ have a wrong pose (core.pose.confidence.success_threshold), and
 the sigma scales and floors (core.pose.confidence.fit_sigma) so that 68 % of the good poses'
 errors fall within 1 sigma. The degraded and occluded copies are the full view with less
 evidence, as real queries are; without them weak evidence is seen only in crops, and full
-views far from the training frames were refused for looking like one (README, Trust).
+views far from the training frames were refused for looking like one (docs/decisions/0020).
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ CALIBRATE: dict[str, Any] = {
     # between optical axes) are left out of the fold map too (not localized): a query is
     # rarely taken where a training image was (0 = off; at most max_gap_fraction of the views).
     # Off: at 0.3 the fold map is so much weaker that the threshold refuses correct queries
-    # (README, Trust)
+    # (docs/decisions/0012)
     "holdout_gap_m": 0.0,
     "max_gap_fraction": 0.3,   # share of the training images the gap may leave out, at most
     "fit_max_samples": 200_000,  # rows of the fold matcher's fit

@@ -41,8 +41,7 @@ STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
 STAGE_SCHEMAS: dict[str, dict[str, Any]] = {
     "localize": query.SCHEMA, "cloud": io.SCHEMA, "matcher": matching.MATCHER_SCHEMA}
 
-# 3D-SIFT tuned on the 7-Scenes kitchen (Kinect colour): a lower contrast threshold and no
-# edge / border rejection give ~10k keypoints there instead of ~3k (measured).
+# 3D-SIFT tuned on the 7-Scenes kitchen (Kinect colour): ~10k keypoints there instead of ~3k
 _DENSE_SIFT3D = {"sift3d": {"min_contrast": 0.003, "edge_ratio": 0.0, "max_border_offset": 10.0}}
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -51,48 +50,27 @@ PRESETS: dict[str, dict[str, Any]] = {
         "matcher": {"fine": {"n_trees": [30, 60], "max_splits": [4095, 16383],
                              "positive_weight": [1.0]}},
     },
+    # every value below was measured against the alternatives, on validation splits where
+    # chosen: docs/decisions/0018 (matcher), 0015 (shortlist, pose, query scale), 0011 (512 px),
+    # 0007 / 0008 (refinement), docs/benchmarks/cameras.md (match_scale)
     "fast": {
         "features3d": _DENSE_SIFT3D,
         "trainingset": {"hard_negatives_per_positive": 2},
-        # successive halving over the same grid (core.matching.search): on the 7-Scenes dev,
-        # mirrored and validation scenes it picks the grid's points (matcher.npz bitwise the
-        # same) with the search 3.8x shorter (47-52 s vs 180-348 s, measured)
-        # the coarse tree binned (core.matching.binned): on the 7-Scenes every-5th scene's
-        # rows 5.7 s instead of 25 s per fit, validation F2 0.561 vs 0.559 (measured)
-        # the forest binned too (core.matching.binnedforest): on those rows 30 trees of 8,191
-        # splits in 5-6 s instead of 22 s, validation F0.5 0.693 vs 0.687 (measured)
+        # successive halving over the same grid; the coarse tree and the forest binned
         "matcher": {
             "search": "halving",
             "coarse": {"builder": "binned"},
             "fine": {"n_trees": [30], "max_splits": [2047, 8191], "positive_weight": [1.0, 2.0],
                      "builder": "binned"},
         },
-        # every training descriptor of each 3D keypoint in the shortlist index (median 17, at
-        # most 318 per keypoint on 7-Scenes redkitchen) rather than 6: more true matches reach
-        # the forest; ef_search 24: HNSW recall@8 0.95 of exact search on that 168k-entry
-        # index (16: 0.92, 32: 0.96), accuracy as with 48 (measured)
+        # every training descriptor of each 3D keypoint in the shortlist index
         "candidates": {"enabled": True, "ef_search": 24, "max_per_keypoint": 0},
-        # Guided-MLESAC by the forest's match probability, at most 2,500 samples: measured on
-        # the 7-Scenes development queries, pose p95 104 -> 47 ms at the same accuracy.
-        # threshold 15 px (at the 512-px query scale): Kinect colour frames carry several
-        # pixels of colour-depth registration and reference-pose error (README), and the
-        # wider band lets the robust refinement use more of the correct matches; measured on
-        # 140 development queries, median position 4.02 -> 3.54 cm over 8 px (12 px: 3.69,
-        # 18 px: 3.64, 22 px: 3.75)
+        # Guided-MLESAC by the forest's match probability; 15 px at the 512-px query scale
         "pose": {"sampling": "guided", "max_iterations": 2500, "threshold_px": 15.0},
-        # SIFT on queries scaled to 512 px (K follows): measured on the 7-Scenes development
-        # queries, latency -20 % at the same accuracy (fewer, steadier keypoints)
-        # queries resampled to the map's own pixel size (zoomed, cropped, other-resolution
-        # photos): chosen on the validation split, docs/benchmarks/cameras.md
+        # SIFT on queries scaled to 512 px, resampled to the map's own pixel size
         "localize": {"max_image_side": 512, "match_scale": "map"},
-        # guided refinement around the pose (core.pose.refine), beyond the paper: one 2D offset
-        # per training view, 16 views, 5 px. Chosen on validation splits held out of the report
-        # splits: realistic synthetic room seed 11 (median 0.90 cm / 0.25 deg without it, 1.83 /
-        # 0.35 plain, 0.49 / 0.15 so) and 7-Scenes frames 455-549 / 3 of a map of frames 0-449
-        # (3.07 cm / 0.79 deg without it, 3.86 / 1.79 plain, 3.47 / 1.27 so, against ICP
-        # references: there it does not help; README)
+        # the guided refinement (core.pose.refine), beyond the paper
         "refine": {"enabled": True, "view_offsets": True, "views": 16, "threshold_px": 5.0},
-        # calibrated confidence and success gating (core.build.calibrate), beyond the paper
         "calibrate": {"enabled": True},
     },
 }

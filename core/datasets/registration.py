@@ -19,12 +19,8 @@ frame sets (0.43-0.47 deg fitted on 16 frames of 0-549 or of 150-699, both 1.97 
 pitch and yaw trade against the principal point (0.1 deg of yaw moves the image like ~0.9 px
 of cx) and tz against the focal length, so those come out within ~0.4 deg and ~1 cm of each
 other from set to set: the fit pins down their combination (the pixel mapping), weakly the
-parts (only the image's perspective separates them). A parallax-free model (t = 0, R = I,
-the README's model) fits best at f = 530.0, cx = 311.9, cy = 238.6 px with 2.42 px (README
-figure 525 / 315.5 / 237.3: 2.70 px); its best cx drifts from 308 px for edges at 1 m to 316 px
-at 3 m, which is the ~3 cm Kinect IR-RGB baseline. Multi-view colour consistency of the
-fused cloud (mean grey std per 2 cm voxel, 55 frames) agreed for the translation-only model:
-12.53, README 12.75, no-baseline fit 13.01, naive 525/320/240 13.33.
+parts (only the image's perspective separates them). The parallax-free model of the
+dataset's README (t = 0, R = I) and the other fits, measured: docs/decisions/0019.
 """
 
 from __future__ import annotations

@@ -24,11 +24,8 @@ Colour and depth are not registered: the colour camera model, its fit
 Default (``color_baseline=True``, ``color_rotation=True``): the scene's colour camera pose is
 the depth pose carried by the measured rigid transform (``x_colour = R x_depth + t``) with the
 measured intrinsics. ``color_rotation=False``: the translation-only model (R = I, tz = 0), as
-imports before it. Measured on the development split (fast preset, same code otherwise): the
-parallax-free fit (f = 530.8, cx = 311.5, cy = 238.6, depth pose) gives median 4.9 cm /
-1.53 deg, with a -2.7 cm forward bias that its 1 % larger focal length explains; the baseline
-model gives 4.0 cm / 1.24 deg (the rigid model's figures: README). ``color_baseline=False``
-writes the depth pose with the parallax-free model.
+imports before it. ``color_baseline=False`` writes the depth pose with the parallax-free
+model. The three models measured against each other: docs/decisions/0019.
 
 The train frames' depth is fused into one coloured cloud averaged per voxel
 (``core.datasets.rgbd``); query frames only contribute their image and pose. Rotations

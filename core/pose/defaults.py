@@ -39,7 +39,7 @@ REFINE: dict[str, Any] = {
     # > 0: the final solve also fits the learned matches within their threshold of the
     # RANSAC pose (no view offset: they come from the cloud, not from a training pose), each
     # weighted this much against a guided match (0 = the guided matches alone; measured:
-    # helps the validation split and synthetic rooms, hurts the 7-Scenes dev split: README)
+    # docs/decisions/0006)
     "learned_weight": 0.0,
     "seed": 0,
 }
