@@ -106,6 +106,8 @@ ERROR_CODES: dict[str, str] = {
     "invalid_input": "a value that cannot be used, e.g. a malformed map id or config (400)",
     "invalid_image": "the upload is not a decodable JPEG or PNG (400)",
     "invalid_scene": "the scene directory or archive does not follow the scene format (400)",
+    "build_failed": "a map build's process ended without a map: a job limit, a crash (a failed "
+                    "job's error, never a response)",
     "invalid_map": "a stored map is corrupt or of an unsupported version",
     "scanloc_error": "another refused operation (400)",
     "unauthorized": "the admin key (X-API-Key) is missing (401)",

@@ -13,6 +13,7 @@ import contextlib
 import functools
 import json
 import logging
+import os
 import queue
 import re
 import shutil
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from app.buildproc import BuildLimits, run_build
 from app.errors import ConflictError, JobNotFoundError
 from app.registry import MapRegistry
 from core.errors import ScanlocError
@@ -153,10 +155,23 @@ class JobStore:
             return int(cur.rowcount)
 
 
-def _default_build(*args: Any, **kwargs: Any) -> Any:
-    from core.build.mapbuild import build_map  # heavy (open3d, sklearn): only when a job runs
+def _default_build(*args: Any, limits: BuildLimits, **kwargs: Any) -> Any:
+    """core.build.mapbuild.build_map in its own process under ``limits``."""
+    return run_build(*args, limits=limits, **kwargs)
 
-    return build_map(*args, **kwargs)
+
+def machine_memory_bytes() -> int:
+    """Physical memory of this machine (bytes; 0 when unknown)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+def build_limits(memory_gb: float, cpu_s: float, timeout_s: float) -> BuildLimits:
+    """The job limits of the settings (memory 0 = three quarters of the machine's)."""
+    memory = int(memory_gb * 2**30) if memory_gb else machine_memory_bytes() * 3 // 4
+    return BuildLimits(memory_bytes=memory, cpu_s=cpu_s, wall_s=timeout_s)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
@@ -195,13 +210,14 @@ class JobManager:
 
     def __init__(self, store: JobStore, registry: MapRegistry, workers: int = 1,
                  build: BuildFn | None = None, build_jobs: int = 1,
-                 scheduler: str | None = None) -> None:
+                 scheduler: str | None = None, limits: BuildLimits | None = None) -> None:
         self.store = store
         self.registry = registry
         # build_jobs / scheduler: where build_map runs its tasks (settings build_jobs and
         # dask_scheduler, as scanloc build-map --jobs / --scheduler)
-        self.build: BuildFn = build or functools.partial(_default_build, jobs=build_jobs,
-                                                         scheduler=scheduler)
+        self.build: BuildFn = build or functools.partial(
+            _default_build, jobs=build_jobs, scheduler=scheduler,
+            limits=limits if limits is not None else BuildLimits())
         self._queue: queue.Queue[tuple[str, BuildRequest] | None] = queue.Queue()
         self._threads = [threading.Thread(target=self._work, name=f"scanloc-job-{i}",
                                           daemon=True) for i in range(workers)]

@@ -24,7 +24,7 @@ from starlette.types import Scope
 from app import openapi_doc
 from app.bodyguard import BodyPace, BodyPaceMiddleware, BufferedBodyMiddleware
 from app.errors import AppError, install_error_handlers
-from app.jobs import JobManager, JobStore, remove_leftovers
+from app.jobs import JobManager, JobStore, build_limits, remove_leftovers
 from app.limiter import ConcurrencyLimiter
 from app.logs import RequestIdMiddleware, configure_logging
 from app.memory import limit_arenas, trim_when_idle
@@ -63,7 +63,9 @@ def build_state(settings: Settings, metrics: Metrics) -> AppState:
         log.warning("default map %r is not loaded: /readyz answers 503", settings.default_map)
     job_manager = JobManager(store, registry, workers=settings.job_workers,
                              build_jobs=settings.build_jobs,
-                             scheduler=settings.dask_scheduler)
+                             scheduler=settings.dask_scheduler,
+                             limits=build_limits(settings.job_memory_gb, settings.job_cpu_s,
+                                                 settings.job_timeout_s))
     limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue,
                                  settings.retry_after_s)
     return AppState(settings, registry, job_manager, limiter, metrics, localize_image)

@@ -47,6 +47,15 @@ class Settings(BaseSettings):
         description="tcp://HOST:PORT of a dask.distributed scheduler whose workers run each "
                     "map build's tasks (scanloc build-map --scheduler); set, it wins over "
                     "build_jobs; the map is the same bit for bit either way")
+    # every map build runs in its own process under these limits (app/buildproc.py)
+    job_memory_gb: float = Field(
+        default=0.0, ge=0,
+        description="address space of a map build's process, GiB (an allocation past it fails "
+                    "the job); 0 = three quarters of the machine's memory")
+    job_cpu_s: float = Field(default=0.0, ge=0,
+                             description="CPU seconds of a map build's process; 0 = no limit")
+    job_timeout_s: float = Field(default=6 * 3600.0, ge=0,
+                                 description="wall seconds of a map build; 0 = no limit")
     max_upload_bytes: int = Field(default=2048 * MiB, gt=0, description="largest scene archive")
     max_unpacked_bytes: int = Field(
         default=8192 * MiB, gt=0, description="largest total size of an archive's files")

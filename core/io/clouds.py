@@ -189,8 +189,31 @@ def _read_ascii(path: Path) -> RawCloud:
                     a[:, 3] if cols in (4, 7) else None)
 
 
+LAS_VLR_HEADER_BYTES = 54  # a variable-length record's header; its data follows
+
+
+def _check_las_header(path: Path) -> None:
+    """laspy trusts the header's VLR count: 0xFFFFFFFF made it loop, allocating ~35 MB/s
+    (issue 33 item 2). The VLRs must fit between the header and the point data, and the point
+    data start within the file (SceneFormatError otherwise)."""
+    with open(path, "rb") as f:
+        head = f.read(104)
+    if len(head) < 104 or head[:4] != b"LASF":
+        raise SceneFormatError(f"not a LAS/LAZ file (no LASF signature): {path.name}")
+    header_size = int.from_bytes(head[94:96], "little")
+    offset = int.from_bytes(head[96:100], "little")
+    n_vlr = int.from_bytes(head[100:104], "little")
+    size = path.stat().st_size
+    if not header_size <= offset <= size or header_size + n_vlr * LAS_VLR_HEADER_BYTES > offset:
+        raise SceneFormatError(
+            f"LAS header is inconsistent ({n_vlr} variable-length records, point data at byte "
+            f"{offset}, header {header_size} bytes, file {size} bytes): {path.name}")
+
+
 def _las_count(path: Path) -> int | None:
     import laspy
+
+    _check_las_header(path)
     try:
         with laspy.open(path) as r:
             return int(r.header.point_count)
@@ -201,6 +224,7 @@ def _las_count(path: Path) -> int | None:
 def _read_las(path: Path) -> RawCloud:
     import laspy
 
+    _check_las_header(path)
     try:
         las = laspy.read(path)
     except Exception as e:  # LaspyException, ValueError, lazrs errors on truncated data

@@ -38,18 +38,21 @@ def test_bad_settings_refuse_to_start(monkeypatch: pytest.MonkeyPatch, name: str
 
 
 def test_jobs_build_with_the_settings(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import core.build.mapbuild
+    """The job's build process gets the settings' workers, scheduler and limits."""
+    import app.jobs
+    from app.buildproc import BuildLimits
 
     calls: list[dict[str, Any]] = []
 
-    def fake_build(scene: Path, out: Path, **kw: Any) -> None:
+    def fake_run_build(scene: Path, out: Path, **kw: Any) -> None:
         calls.append(kw)
         raise SceneFormatError("fake")
 
-    monkeypatch.setattr(core.build.mapbuild, "build_map", fake_build)
+    monkeypatch.setattr(app.jobs, "run_build", fake_run_build)
     store = JobStore(tmp_path / ".jobs.sqlite3")
+    limits = BuildLimits(memory_bytes=2**30, cpu_s=60, wall_s=120)
     mgr = JobManager(store, MapRegistry(tmp_path), build_jobs=2,
-                     scheduler="tcp://127.0.0.1:8786")
+                     scheduler="tcp://127.0.0.1:8786", limits=limits)
     mgr.start()
     job = mgr.submit(BuildRequest("a", "fast", None, tmp_path, "scene_path"))
     deadline = time.monotonic() + 10
@@ -58,4 +61,5 @@ def test_jobs_build_with_the_settings(tmp_path: Path, monkeypatch: pytest.Monkey
         time.sleep(0.01)
     mgr.stop()
     store.close()
+    assert [c["limits"] for c in calls] == [limits]
     assert [(c["jobs"], c["scheduler"]) for c in calls] == [(2, "tcp://127.0.0.1:8786")]

@@ -452,3 +452,20 @@ def test_pcd_open3d_would_misread_is_refused(tmp_path: Path) -> None:
         (tmp_path / name).write_bytes(content)
         with pytest.raises(SceneFormatError, match=match):
             read_cloud(tmp_path / name)
+
+
+def test_las_with_an_impossible_vlr_count_is_refused_at_once(tmp_path: Path) -> None:
+    """Issue 33 item 2: the VLR count at offset 100 set to 0xFFFFFFFF made laspy loop inside
+    the server (RSS 4.7 GB after 139 s)."""
+    import time
+
+    xyz = np.random.default_rng(0).uniform(0, 1, (50, 3))
+    write_las(tmp_path / "c.las", xyz, None, np.arange(50, dtype=np.uint16))
+    assert len(read_cloud(tmp_path / "c.las")) == 50
+    data = bytearray((tmp_path / "c.las").read_bytes())
+    data[100:104] = b"\xff\xff\xff\xff"
+    (tmp_path / "bad.las").write_bytes(bytes(data))
+    t0 = time.monotonic()
+    with pytest.raises(SceneFormatError, match="LAS header is inconsistent"):
+        read_cloud(tmp_path / "bad.las")
+    assert time.monotonic() - t0 < 5

@@ -1,0 +1,157 @@
+"""Map builds in their own process, under limits (issue 33 item 2).
+
+A POST /maps job parses uploaded files (clouds in five formats, E57, images) and runs for
+minutes: a parser that loops, allocates without bound or crashes natively must fail its job,
+never the service. ``run_build`` runs core.build.mapbuild.build_map in a fresh interpreter
+(``spawn``: no threads or locks inherited from the server) with
+
+- an address-space limit (RLIMIT_AS, ``memory_bytes``): an allocation past it raises
+  MemoryError inside the build;
+- a CPU-time limit (RLIMIT_CPU, ``cpu_s``), the kernel's SIGXCPU / SIGKILL past it;
+- a wall-time limit (``wall_s``): the process is killed when it runs longer;
+
+and relays its progress through a pipe. Whatever ends the process, the caller gets the
+build's own ScanlocError (the same class and message as in process) or a BuildFailedError
+that says in words what happened (limit, signal, exit code).
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing
+import os
+import resource
+import signal
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from core import errors as core_errors
+from core.errors import ScanlocError
+
+Progress = Callable[[str, float], None]
+POLL_S = 0.2
+
+
+class BuildFailedError(ScanlocError):
+    """The build process ended without a result: a limit, a crash, a kill."""
+
+    code = "build_failed"
+
+
+@dataclass(frozen=True)
+class BuildLimits:
+    """0 = no limit. ``memory_bytes``: the build process's address space; ``cpu_s``: its CPU
+    seconds (worker processes of ``jobs`` > 1 count on their own); ``wall_s``: seconds from
+    start to result."""
+
+    memory_bytes: int = 0
+    cpu_s: float = 0.0
+    wall_s: float = 0.0
+
+
+BUILDER = "core.build.mapbuild:build_map"
+
+
+def run_build(scene_dir: str | Path, out_dir: str | Path, *, limits: BuildLimits,
+              progress: Progress | None = None, builder: str = BUILDER,
+              **kwargs: Any) -> None:
+    """``build_map(scene_dir, out_dir, progress=..., **kwargs)`` in a child process under
+    ``limits``; raises what the build raised (ScanlocError subclasses by name) or
+    BuildFailedError. ``builder`` ("module:function") names the build function the child
+    imports (tests name misbehaving ones)."""
+    ctx = multiprocessing.get_context("spawn")
+    receive, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, name="scanloc-build", daemon=True,
+                       args=(send, builder, str(scene_dir), str(out_dir), kwargs, limits))
+    proc.start()
+    send.close()
+    t0 = time.monotonic()
+    try:
+        result = _relay(receive, proc, progress, limits, t0)
+    finally:
+        if proc.is_alive():
+            proc.kill()
+        proc.join(10)
+        receive.close()
+    if result is None:
+        raise _died(proc.exitcode, limits, time.monotonic() - t0)
+    if result[0] == "error":
+        raise _rebuild_error(result[1], result[2])
+
+
+def _relay(receive: Connection, proc: Any, progress: Progress | None, limits: BuildLimits,
+           t0: float) -> tuple[str, ...] | None:
+    """Messages of the child until its result (None when it ended without one)."""
+    while True:
+        if limits.wall_s and time.monotonic() - t0 > limits.wall_s:
+            proc.kill()
+            raise BuildFailedError(f"the build ran longer than the job time limit of "
+                                   f"{limits.wall_s:g} s (SCANLOC_JOB_TIMEOUT_S) and was "
+                                   "stopped", limit="wall_s")
+        if receive.poll(POLL_S):
+            try:
+                msg = receive.recv()
+            except (EOFError, OSError):
+                return None
+            if msg[0] == "progress":
+                if progress is not None:
+                    progress(msg[1], msg[2])
+                continue
+            return tuple(msg)
+        if not proc.is_alive() and not receive.poll(0):
+            return None
+
+
+def _died(code: int | None, limits: BuildLimits, seconds: float) -> BuildFailedError:
+    if code is not None and code < 0:
+        sig = signal.Signals(-code)
+        if sig == signal.SIGXCPU or (sig == signal.SIGKILL and limits.cpu_s
+                                     and seconds >= limits.cpu_s):
+            return BuildFailedError(f"the build used more than the job CPU limit of "
+                                    f"{limits.cpu_s:g} s (SCANLOC_JOB_CPU_S)", limit="cpu_s")
+        what = {signal.SIGSEGV: "crashed (segmentation fault: a corrupt input file?)",
+                signal.SIGBUS: "crashed (bus error: a corrupt or truncated input file?)",
+                signal.SIGABRT: "aborted (a library gave up on an input)",
+                signal.SIGKILL: "was killed (out of memory?)"}.get(sig, f"ended by {sig.name}")
+        return BuildFailedError(f"the build process {what}", signal=sig.name)
+    return BuildFailedError(f"the build process exited with status {code} without a result",
+                            exit_code=code)
+
+
+def _rebuild_error(kind: str, message: str) -> ScanlocError:
+    cls = getattr(core_errors, kind, None)
+    if kind == "BuildFailedError":
+        return BuildFailedError(message)
+    if isinstance(cls, type) and issubclass(cls, ScanlocError):
+        return cls(message)
+    return BuildFailedError(f"internal error in the build: {message}")
+
+
+def _child(send: Connection, builder: str, scene_dir: str, out_dir: str,
+           kwargs: Mapping[str, Any], limits: BuildLimits) -> None:
+    """The build process: limits first, then the build; one result message."""
+    if limits.memory_bytes:
+        resource.setrlimit(resource.RLIMIT_AS, (limits.memory_bytes, limits.memory_bytes))
+    if limits.cpu_s:
+        soft = max(1, int(limits.cpu_s))
+        resource.setrlimit(resource.RLIMIT_CPU, (soft, soft + 5))
+    os.environ.setdefault("OMP_NUM_THREADS", str(os.cpu_count() or 1))
+    try:
+        module, name = builder.split(":")
+        build = getattr(importlib.import_module(module), name)
+        build(scene_dir, out_dir, progress=lambda s, f: send.send(("progress", s, f)), **kwargs)
+        send.send(("done",))
+    except ScanlocError as e:
+        send.send(("error", type(e).__name__, e.message))
+    except MemoryError:
+        send.send(("error", "BuildFailedError",
+                   f"the build needed more memory than the job limit of "
+                   f"{limits.memory_bytes / 2**30:.1f} GiB (SCANLOC_JOB_MEMORY_GB)"))
+    except BaseException as e:  # the result must reach the server whatever happened
+        send.send(("error", "internal", f"{type(e).__name__}: {e}"))
+    finally:
+        send.close()
