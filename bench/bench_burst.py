@@ -6,7 +6,7 @@ defect 5): how fast the refused requests get their 503, how long the admitted on
         [--out bench/results/burst.json]
 
 Builds a small synthetic map on the spot (or serves ``--map``), starts
-``uvicorn --factory app.main:create_app`` on a free loopback port, warms it up with a few
+the launcher ``python -m app.server`` on a free loopback port, warms it up with a few
 sequential queries, then fires ``--bursts`` bursts of ``--clients`` simultaneous
 ``POST /localize`` requests (one httpx client, so one connection, per simulated client; a
 real query image of the scene each), waiting ``--gap`` seconds after each burst has been

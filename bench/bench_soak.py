@@ -7,7 +7,7 @@ process's RSS is sampled all along.
         [--out bench/results/soak.json]
 
 Builds a small synthetic map on the spot (or serves ``--map``) and starts
-``uvicorn --factory app.main:create_app`` on a free loopback port (bench/loopback.py). Warm-up:
+the launcher ``python -m app.server`` on a free loopback port (bench/loopback.py). Warm-up:
 ``--warmup`` bursts of ``--clients`` simultaneous ``POST /localize`` (as bench_burst.py), each
 followed by ``--gap`` seconds of idle; the RSS at the end of the last warm-up gap is the
 reference. Then bursts with idle gaps until ``--minutes`` have passed, and a last idle of
