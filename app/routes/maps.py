@@ -249,7 +249,7 @@ async def create_map(request: Request, response: Response, state: State) -> JobI
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/json":
         try:
-            raw = await request.json()
+            raw = json.loads(await _small_body(request))
         except ValueError as e:
             raise InvalidInputError(f"request body is not valid JSON: {e}") from e
         except RecursionError as e:
@@ -290,6 +290,23 @@ async def create_map(request: Request, response: Response, state: State) -> JobI
             "POST /maps takes application/json or multipart/form-data (or a urlencoded form)")
     response.headers["Location"] = f"/jobs/{info.id}"
     return info
+
+
+MAX_JSON_BODY_BYTES = 1024 * 1024  # a map request is map_id, preset, config, scene_path
+
+
+async def _small_body(request: Request) -> bytes:
+    """The request body, refused (413) past MAX_JSON_BODY_BYTES while it streams in (a JSON
+    map request is a few KB; archives come as multipart, streamed to disk)."""
+    chunks, n = [], 0
+    async for chunk in request.stream():
+        n += len(chunk)
+        if n > MAX_JSON_BODY_BYTES:
+            raise PayloadTooLargeError(f"a JSON map request is at most {MAX_JSON_BODY_BYTES} "
+                                       "bytes (send a scene archive as multipart/form-data)",
+                                       max_bytes=MAX_JSON_BODY_BYTES)
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 @public.get("/maps", response_model=MapList, openapi_extra=OPTIONAL_ADMIN,

@@ -364,3 +364,12 @@ async def test_deeply_nested_json_is_a_400(models: Path) -> None:
         r = await c.post("/maps", headers={**ADMIN, "content-type": "application/json"},
                          content='{"map_id": "x", "config": ' + deep + "}")
         assert "nested too deeply" in assert_error(r, 400, "invalid_input")["message"]
+
+
+async def test_a_json_map_request_is_small(models: Path) -> None:
+    """Issue 33 item 6: the POST /maps JSON body was read whole (up to 2 GiB) before parsing."""
+    async with serve(models) as (_, c):
+        body = b'{"map_id": "x", "scene_path": "s", "pad": "' + b"a" * (2 * 1024 * 1024) + b'"}'
+        r = await c.post("/maps", headers={**ADMIN, "content-type": "application/json"},
+                         content=body)
+    assert assert_error(r, 413, "payload_too_large")["details"]["max_bytes"] == 1024 * 1024
