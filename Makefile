@@ -25,7 +25,7 @@ typecheck: setup
 test: setup lint typecheck
 	$(BIN)/pytest
 
-# the suite without the tests marked slow (map builds, multi-second runs): ~1.5 min on 2 cores
+# the suite without the tests marked slow (map builds, multi-second runs): ~70 s on 2 cores
 test-fast: setup
 	$(BIN)/pytest -m "not slow"
 

@@ -42,6 +42,7 @@ def test_memory_past_the_limit_fails_the_build(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 60
 
 
+@pytest.mark.slow
 def test_wall_and_cpu_limits_stop_the_build(tmp_path: Path) -> None:
     t0 = time.monotonic()
     with pytest.raises(BuildFailedError, match="longer than the job time limit of 3 s"):

@@ -31,6 +31,8 @@ from tests.core.datasets.fake_colmap import (
     write_model,
 )
 
+pytestmark = pytest.mark.slow  # renders a fake COLMAP model: ~4 s
+
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory: pytest.TempPathFactory) -> FakeColmap:

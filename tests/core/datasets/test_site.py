@@ -15,6 +15,8 @@ from core.datasets.synthetic import make_demo_scene
 from core.errors import InvalidInputError
 from core.io.scenes import read_scene
 
+pytestmark = pytest.mark.slow  # a demo scene cut into blocks: ~3 s
+
 SCENE: dict[str, Any] = {"n_train": 16, "n_query": 6, "point_spacing": 0.03}
 
 

@@ -126,6 +126,7 @@ def test_cloud_colours_match_images_and_occlusion_is_exact(scene_dir: Path) -> N
     assert n_occluded_total > 5000  # the occluders do hide part of the room in these views
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed(tmp_path: Path, scene_dir: Path) -> None:
     make_demo_scene(tmp_path / "a", seed=3, config=SMALL)
     make_demo_scene(tmp_path / "b", seed=4, config=SMALL)

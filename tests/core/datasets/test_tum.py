@@ -31,6 +31,8 @@ from core.geometry import project
 from core.io.scenes import read_scene
 from tests.core.datasets.fake_tum import FR3, ROOM, FakeTum, write_fake_tum
 
+pytestmark = pytest.mark.slow  # renders a fake TUM sequence: ~3 s
+
 
 @pytest.fixture(scope="module")
 def fake(tmp_path_factory: pytest.TempPathFactory) -> FakeTum:

@@ -30,6 +30,8 @@ from core.geometry import project
 from core.io.scenes import read_scene
 from tests.core.datasets.fake_12scenes import COLOR, DEPTH, ROOM12, Fake12, write_fake_12scenes
 
+pytestmark = pytest.mark.slow  # renders a fake 12-Scenes dataset: ~4 s
+
 SEED = 3
 ALL = slice(0, None, 1)
 

@@ -8,6 +8,8 @@ from core.errors import InvalidInputError
 from core.matching.matcher import train_matcher, two_way_best
 from core.matching.trees import TreeEnsemble
 
+pytestmark = pytest.mark.slow  # trains a matcher for its fixture: ~6 s
+
 SMALL = {"grid_max_samples": 6000, "coarse": {"max_splits": [63, 255], "positive_weight": [1, 4]},
          "fine": {"n_trees": [20], "max_splits": [1023], "positive_weight": [1.0]}}
 
