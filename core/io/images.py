@@ -21,23 +21,56 @@ MAX_IMAGE_PIXELS = 50_000_000
 MAX_IMAGE_SIDE = 20_000
 
 
+def png_size(data: bytes, complete: bool = False) -> tuple[int, int]:
+    """(width, height) of a PNG from its IHDR chunk; with ``complete`` the chunks are walked to
+    IEND too (a truncated file never gets there). ImageDecodeError otherwise."""
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise ImageDecodeError("PNG file is truncated or has no IHDR header")
+    w, h = struct.unpack(">II", data[16:24])
+    if not complete:
+        return int(w), int(h)
+    pos = 8
+    while pos + 8 <= len(data):
+        length, ctype = struct.unpack(">I4s", data[pos:pos + 8])
+        end = pos + 12 + length
+        if end > len(data):
+            break
+        if ctype == b"IEND":
+            return int(w), int(h)
+        pos = end
+    raise ImageDecodeError("PNG file is truncated (no IEND chunk)")
+
+
+def jpeg_size(data: bytes, complete: bool = False) -> tuple[int, int]:
+    """(width, height) of a JPEG from its frame header (the first one; with ``complete`` the
+    last before the scan, and the scan must be followed by an end-of-image marker).
+    ImageDecodeError otherwise."""
+    size = None
+    try:
+        for marker, pos, length in jpeg_segments(data):
+            if marker in SOF_MARKERS and pos + 9 <= len(data):
+                h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
+                size = (int(w), int(h))
+                if not complete:
+                    return size
+            if marker == 0xDA:  # start of scan: entropy-coded data follows, ended by EOI
+                if size is None:
+                    raise ImageDecodeError("JPEG file has no frame header before its scan")
+                # inside scans 0xFF is stuffed (FF00) or a restart marker: FFD9 can only be EOI
+                if data.find(b"\xff\xd9", pos + 2 + length) < 0:
+                    raise ImageDecodeError("JPEG file is truncated (no end-of-image marker)")
+                return size
+    except JpegStructureError as e:
+        raise ImageDecodeError(f"JPEG file is corrupt ({e})") from e
+    raise ImageDecodeError("JPEG file is truncated (no image data)" if complete
+                           else "JPEG file has no frame header")
+
+
 def header_size(data: bytes) -> tuple[str, int, int]:
-    """("jpeg" | "png", width, height) from the file's header; ImageDecodeError for another
-    format, a missing or corrupt header."""
+    """("jpeg" | "png", width, height) from the file's header (``png_size`` / ``jpeg_size``,
+    not checked for completeness); ImageDecodeError for another format."""
     if data[:8] == PNG_MAGIC:
-        if len(data) < 24 or data[12:16] != b"IHDR":
-            raise ImageDecodeError("PNG file is truncated or has no IHDR header")
-        w, h = struct.unpack(">II", data[16:24])
-        return "png", int(w), int(h)
+        return ("png", *png_size(data))
     if data[:3] == JPEG_MAGIC:
-        try:
-            for marker, pos, _ in jpeg_segments(data):
-                if marker in SOF_MARKERS and pos + 9 <= len(data):
-                    h, w = struct.unpack(">HH", data[pos + 5:pos + 9])
-                    return "jpeg", int(w), int(h)
-                if marker == 0xDA:
-                    break
-        except JpegStructureError as e:
-            raise ImageDecodeError(f"JPEG file is corrupt ({e})") from e
-        raise ImageDecodeError("JPEG file has no frame header")
+        return ("jpeg", *jpeg_size(data))
     raise ImageDecodeError("not a JPEG or PNG file")
