@@ -237,8 +237,9 @@ class MapInfo(BaseModel):
                                   "(calibrated maps); a request's min_confidence overrides it")
     success_tradeoff: list[TradeoffPoint] | None = Field(
         default=None, description="what a min_confidence trades on the map's calibration "
-        "images (in-sample): per threshold, the share of good poses that succeed and of "
-        "successes that are wrong; null for heuristic maps")
+        "images (out of fold: each scored by a model fitted without its trajectory block): per "
+        "threshold, the share of good poses that succeed and of successes that are wrong; "
+        "null for heuristic maps")
     stats: dict[str, Any] | None = Field(default=None, description="build statistics (admin)")
 
 

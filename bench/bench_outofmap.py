@@ -3,6 +3,7 @@
     .venv/bin/python bench/bench_outofmap.py --map MAP_DIR \
         [--sources synthetic,sklearn,7scenes,procedural] [--exclude 7scenes] \
         [--per-source 50] [--seed 0] [--scene SCENE_DIR --split query --every 1] \
+        [--crops N] [--variants default|NAME,NAME] \
         [--overrides JSON] --out bench/results/outofmap.json [--plot reliability.png]
 
 Out-of-map part: ``--per-source`` images of each source of bench/outofmap_sources.py (minus
@@ -15,11 +16,13 @@ Every image is localized with the confidence gate open (``localize.min_confidenc
 that a pose the gate refuses is still scored; "success" is then what the service would report
 (confidence >= the map's success threshold, or ``--overrides``' min_confidence).
 
-In-map part (with ``--scene``): the split's queries (``--crops``: and random crops of them).
-Correct = the pose found is within 10 cm and 5 deg of the scene's pose
+In-map part (with ``--scene``): the split's queries (``--crops``: and random crops of them;
+``--variants``: and each query as other cameras deliver it, bench/cameras_variants.py).
+Correct = the pose found, reported or refused, is within 10 cm and 5 deg of the scene's pose
 (core.metrics.pose_errors); an image without a pose is incorrect. Reported: success
-rate, the fraction correct among successes, the ECE (10 bins) and reliability table of
-``confidence`` against correctness over all queries, and, for results that carry
+rate, the fraction correct among successes, the fraction of correct poses that succeed,
+the ECE (10 bins) and reliability table of ``confidence`` against correctness over all
+queries, and, for results that carry
 ``position_sigma_m`` / ``rotation_sigma_deg``, the 1-sigma coverage: the fraction of successful
 queries whose position (rotation) error is at most that sigma. ``combined`` adds the out-of-map
 images (all incorrect) to the queries: its ECE depends on the mix, so read it with the counts.
@@ -41,11 +44,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cameras_variants import DEFAULT, VARIANTS, Query
 from outofmap_sources import SOURCES
 
 from core.build.calibrate import crop_view
 from core.eval.evaluate import truth_pose
-from core.geometry import Camera
+from core.geometry import Camera, Pose
 from core.io.scenes import load_image, read_scene
 from core.map.mapio import Map, load_map
 from core.metrics import expected_calibration_error, pose_errors, reliability, wilson_upper
@@ -137,11 +141,12 @@ def coverage(recs: list[dict[str, Any]], err_key: str, sigma_key: str) -> dict[s
 
 
 def run_inmap(m: Map, scene_dir: str, split: str, every: int,
-              overrides: dict[str, Any] | None, crops: int = 0, seed: int = 0
-              ) -> dict[str, Any]:
+              overrides: dict[str, Any] | None, crops: int = 0, seed: int = 0,
+              variants: tuple[str, ...] = ()) -> dict[str, Any]:
     """Localize the split's queries (and ``crops`` random crops of each, 30-60 % of the side,
-    in ``crops``: the regime where poses go wrong); success rate, accuracy, calibration and
-    sigma coverage."""
+    in ``crops``: the regime where poses go wrong; and each query as the other cameras of
+    ``variants`` deliver it, bench/cameras_variants.py); success rate, accuracy, calibration
+    and sigma coverage. A pose refused by the gate or the intrinsics checks is scored too."""
     scene = read_scene(scene_dir)
     images = scene.split(split)[:: max(1, every)]
     if not images:
@@ -149,16 +154,22 @@ def run_inmap(m: Map, scene_dir: str, split: str, every: int,
     rng = np.random.default_rng(seed)
     recs: list[dict[str, Any]] = []
     crop_recs: list[dict[str, Any]] = []
-    for im in images:
+    var_recs: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
+    for i, im in enumerate(images):
         img = load_image(im.path)
-        views = [(img, im.camera, recs)] + [
-            (*crop_view(img, im.camera, rng, (0.3, 0.6)), crop_recs) for _ in range(crops)]
-        for v_img, v_cam, out in views:
+        # the truth in the scan's own frame, as localize answers (georeferenced scenes)
+        gt = truth_pose(im, "dataset", scene.origin)
+        views = [(img, im.camera, recs, gt)] + [
+            (*crop_view(img, im.camera, rng, (0.3, 0.6)), crop_recs, gt) for _ in range(crops)]
+        for name in variants:
+            shot = VARIANTS[name].make(Query(img, im.camera, i))
+            if shot.reported is not None:  # the truth turns with a portrait camera frame
+                views.append((shot.image, shot.reported, var_recs[name],
+                              None if gt is None else Pose(shot.frame @ gt.R, shot.frame @ gt.t)))
+        for v_img, v_cam, out, v_gt in views:
             res, ok = localize_ungated(m, v_img, v_cam, overrides)
-            # the truth in the scan's own frame, as localize answers (georeferenced scenes)
-            gt = truth_pose(im, "dataset", scene.origin)
-            dp, dr = pose_errors(gt, res.cam_from_world if res.success else None)
-            # correct: the pose found (reported or refused by the gate) is within the bounds
+            dp, dr = pose_errors(v_gt, res.cam_from_world)
+            # correct: the pose found (reported or refused) is within the bounds
             out.append({"file": im.file, "position_error_m": dp, "rotation_error_deg": dr,
                         "correct": bool(dp <= MAX_POS_M and dr <= MAX_ROT_DEG)}
                        | record(res, ok))
@@ -166,17 +177,23 @@ def run_inmap(m: Map, scene_dir: str, split: str, every: int,
     if crops:
         summary["crops"] = _inmap_summary(crop_recs)
         summary["with_crops"] = _inmap_summary(recs + crop_recs)
+    if variants:
+        summary["variants"] = {name: _inmap_summary(v) for name, v in var_recs.items()}
+        summary["all_variants"] = _inmap_summary([r for v in var_recs.values() for r in v])
     return summary
 
 
 def _inmap_summary(recs: list[dict[str, Any]]) -> dict[str, Any]:
     conf = np.array([r["confidence"] for r in recs])
-    ok = np.array([r["correct"] for r in recs])
-    succ = np.array([r["success"] for r in recs])
+    ok = np.array([r["correct"] for r in recs], bool)
+    succ = np.array([r["success"] for r in recs], bool)
     return {
-        "queries": len(recs), "success_rate": float(succ.mean()),
-        "correct_rate": float(ok.mean()),
+        "queries": len(recs), "success_rate": float(succ.mean()) if len(recs) else math.nan,
+        "correct_rate": float(ok.mean()) if len(recs) else math.nan,
         "correct_among_successes": float(ok[succ].mean()) if succ.any() else math.nan,
+        "success_among_correct": float(succ[ok].mean()) if ok.any() else math.nan,
+        "successes": int(succ.sum()), "wrong_successes": int((succ & ~ok).sum()),
+        "correct": int(ok.sum()),
         "ece": expected_calibration_error(conf, ok, BINS),
         "reliability": reliability(conf, ok, BINS),
         "position_coverage": coverage(recs, "position_error_m", "position_sigma_m"),
@@ -231,6 +248,17 @@ def plot(path: str, inmap: dict[str, Any] | None, out_conf: dict[str, np.ndarray
     plt.close(fig)
 
 
+def variant_names(spec: str) -> tuple[str, ...]:
+    """The camera variants of ``--variants`` (exits on an unknown name or a rendered one)."""
+    names = [n for n in spec.split(",") if n]
+    if names == ["default"]:
+        names = [n for n in DEFAULT if not VARIANTS[n].rendered and n != "as-captured"]
+    bad = [n for n in names if n not in VARIANTS or VARIANTS[n].rendered]
+    if bad:
+        sys.exit(f"--variants: unknown or rendered (needs a synthetic scene): {bad}")
+    return tuple(names)
+
+
 def choose_sources(a: argparse.Namespace) -> tuple[list[str], dict[str, str]]:
     """The sources to run, and those skipped with why."""
     wanted = [s for s in a.sources.split(",") if s]
@@ -261,7 +289,8 @@ def print_report(res: dict[str, Any]) -> None:
     im = res.get("inmap")
     if im:
         print(f"in-map: {im['queries']} queries, success {im['success_rate']:.1%}, correct "
-              f"{im['correct_rate']:.1%} (among successes {im['correct_among_successes']:.1%}), "
+              f"{im['correct_rate']:.1%} (among successes {im['correct_among_successes']:.1%}; "
+              f"of the correct poses {im['success_among_correct']:.1%} succeed), "
               f"ECE({BINS}) {im['ece']:.3f}")
         t = im["reliability"]
         for i, n in enumerate(t["count"]):
@@ -274,12 +303,13 @@ def print_report(res: dict[str, Any]) -> None:
             print(f"  {key}: " + ("no sigmas in the results" if c is None else
                                   f"{c['within_1_sigma']:.1%} of {c['queries']} within 1 sigma, "
                                   f"median error / sigma {c['median_error_over_sigma']:.2f}"))
-        for key in ("crops", "with_crops"):
-            c = im.get(key)
+        rows = [(key, im.get(key)) for key in ("crops", "with_crops", "all_variants")]
+        rows += list((im.get("variants") or {}).items())
+        for key, c in rows:
             if c:
-                print(f"{key}: {c['queries']} images, success {c['success_rate']:.1%}, correct "
-                      f"among successes {c['correct_among_successes']:.1%}, ECE({BINS}) "
-                      f"{c['ece']:.3f}")
+                print(f"{key}: {c['queries']} images, correct {c['correct']}, of them "
+                      f"{c['success_among_correct']:.1%} succeed; {c['wrong_successes']} of "
+                      f"{c['successes']} successes wrong, ECE({BINS}) {c['ece']:.3f}")
         print(f"combined (in-map + out-of-map as incorrect): ECE {res['combined']['ece']:.3f} "
               f"over {res['combined']['images']} images")
 
@@ -299,6 +329,10 @@ def main() -> int:
     ap.add_argument("--crops", type=int, default=0,
                     help="also localize this many random crops of each query (30-60 %% of the "
                          "side): a harder in-map set for the reliability diagram")
+    ap.add_argument("--variants", default="",
+                    help="also localize each query as these cameras deliver it (comma-"
+                         "separated names of bench/cameras_variants.py, 'default' for its "
+                         "DEFAULT list without the rendered ones)")
     ap.add_argument("--out", default="bench/results/outofmap.json")
     ap.add_argument("--plot", help="write the reliability diagram PNG here")
     a = ap.parse_args()
@@ -320,7 +354,8 @@ def main() -> int:
                 for n, s in res["outofmap"]["sources"].items()}
     inmap = None
     if a.scene:
-        inmap = run_inmap(m, a.scene, a.split, a.every, overrides, a.crops, a.seed)
+        inmap = run_inmap(m, a.scene, a.split, a.every, overrides, a.crops, a.seed,
+                          variant_names(a.variants))
         res |= {"scene": a.scene, "split": a.split, "every": a.every, "inmap": inmap}
         conf = np.concatenate([[r["confidence"] for r in inmap["queries_detail"]],
                                *out_conf.values()])

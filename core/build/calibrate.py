@@ -60,14 +60,18 @@ from core.parallel import Parallel
 from core.pose.confidence import (
     GOOD_POSITION_M,
     GOOD_ROTATION_DEG,
+    MAX_FOCAL_BIAS,
     Calibration,
     PoseQuality,
     fit_calibration,
 )
+from core.query.camera import focal_warning
 
 FOREIGN_SEED = 500  # synthetic room seeds used here start at this (bench/ uses >= 1000)
 VIEWS_PER_ROOM = 10
 SAMPLES_PER_TASK = 4  # calibration images localized per task (each task rebuilds the fold map)
+OWN_CAMERA = ("holdout", "degraded", "occluded")  # kinds sent with the scan's own intrinsics
+MIN_BIAS_SAMPLES = 5  # good poses of them a focal bias needs
 
 Sample = tuple[str, np.ndarray, Camera, Pose | None]  # (kind, BGR image, camera, truth)
 
@@ -82,11 +86,13 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     if not 0.0 <= float(cfg["max_false_success"]) < 1.0:
         raise InvalidInputError("calibrate.max_false_success must be in [0, 1)")
     for key in ("crops_per_image", "degraded_per_image", "occluded_per_image",
-                "shuffles_per_image", "foreign_images"):
+                "shuffles_per_image", "zoomed_per_image", "misreported_per_image",
+                "foreign_images"):
         v = cfg[key]
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise InvalidInputError(f"calibrate.{key} must be an integer >= 0, got {v!r}")
-    for key in ("degrade_blur_px", "degrade_exposure", "occlude_fraction"):
+    for key in ("degrade_blur_px", "degrade_exposure", "occlude_fraction",
+                "zoom_magnification", "focal_error"):
         v = cfg[key]
         if (not isinstance(v, list | tuple) or len(v) != 2
                 or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
@@ -95,6 +101,10 @@ def check_config(cfg: Mapping[str, Any]) -> None:
     if cfg["occlude_fraction"][1] >= 1.0 or cfg["degrade_exposure"][0] <= 0.0:
         raise InvalidInputError("calibrate.occlude_fraction must stay below 1 and "
                                 "calibrate.degrade_exposure above 0")
+    if not 1.0 <= cfg["zoom_magnification"][0] <= cfg["zoom_magnification"][1] <= 8.0:
+        raise InvalidInputError("calibrate.zoom_magnification must be [lo, hi] in [1, 8]")
+    if cfg["focal_error"][1] >= 0.5:
+        raise InvalidInputError("calibrate.focal_error must stay below 0.5")
     if int(cfg["tiles"]) < 2:
         raise InvalidInputError("calibrate.tiles must be >= 2")
     g, m = cfg["holdout_gap_m"], cfg["max_gap_fraction"]
@@ -189,9 +199,10 @@ def fold_arrays(fm: Map) -> dict[str, Any]:
 
 def _localize_task(chunk: Sequence[tuple[np.ndarray, Camera]], fold: Mapping[str, Any],
                    overrides: Mapping[str, Any]
-                   ) -> list[tuple[bool, PoseQuality | None, Pose | None]]:
-    """(success, evidence, pose) of each calibration image of ``chunk`` in the fold map
-    (rebuilt from ``fold_arrays``: the same map in this process or in a worker)."""
+                   ) -> list[tuple[bool, PoseQuality | None, Pose | None, int]]:
+    """(success, evidence, pose, warnings other than the focal one) of each calibration image
+    of ``chunk`` in the fold map (rebuilt from ``fold_arrays``: the same map in this process
+    or in a worker); the pose also where it was refused."""
     from core.query.localize import localize_image
 
     cand = fold["candidates"]
@@ -200,11 +211,13 @@ def _localize_task(chunk: Sequence[tuple[np.ndarray, Camera]], fold: Mapping[str
              fold["descriptors"], DescriptorMatcher.from_arrays(fold["matcher"], fold["report"]),
              CandidateIndex.from_arrays(cand, fold["config"]["candidates"]) if cand else None,
              LiftedFeatures.from_arrays(lifted) if lifted is not None else None)
+    tol = float(fold["config"]["localize"]["focal_tolerance"])
     out = []
     for img, cam in chunk:
         res = localize_image(fm, img, cam, overrides)
-        # a refused pose counts as none: the calibration learns what the gate lets through
-        out.append((res.success, res.quality, res.cam_from_world if res.success else None))
+        q = res.quality
+        focal = q is not None and focal_warning(q.focal_offset, q.focal_sigma, tol) is not None
+        out.append((res.success, q, res.cam_from_world, len(res.warnings) - int(focal)))
     return out
 
 
@@ -292,28 +305,64 @@ def _render_foreign(n: int, cam: Camera) -> Iterator[np.ndarray]:
         seed += 1
 
 
+def zoom_view(img: np.ndarray, cam: Camera, rng: np.random.Generator, mag: Sequence[float]
+              ) -> tuple[np.ndarray, Camera]:
+    """A zoomed camera's view: a random crop of 1 / m of the side (m uniform in ``mag``
+    [lo, hi]) resampled to the full size, with its intrinsics (cv2's pixel-centre
+    convention): the query of a phone zoomed in, at another scale than the training views."""
+    import cv2
+
+    m = rng.uniform(float(mag[0]), float(mag[1]))
+    w, h = max(16, round(cam.width / m)), max(16, round(cam.height / m))
+    x0, y0 = int(rng.integers(0, cam.width - w + 1)), int(rng.integers(0, cam.height - h + 1))
+    s = w / cam.width
+    out = cv2.resize(np.ascontiguousarray(img[y0:y0 + h, x0:x0 + w]), (cam.width, cam.height),
+                     interpolation=cv2.INTER_LINEAR)
+    return out, Camera(cam.fx / s, cam.fy / s, (cam.cx - x0 + 0.5) / s - 0.5,
+                       (cam.cy - y0 + 0.5) / s - 0.5, cam.width, cam.height)
+
+
+def misreported(cam: Camera, rng: np.random.Generator, err: Sequence[float]) -> Camera:
+    """``cam`` with its focal lengths reported off by a relative error uniform in ``err``
+    [lo, hi], of either sign: intrinsics a client guessed (EXIF, a device profile)."""
+    f = 1.0 + float(rng.choice([-1.0, 1.0])) * rng.uniform(float(err[0]), float(err[1]))
+    return Camera(cam.fx * f, cam.fy * f, cam.cx, cam.cy, cam.width, cam.height)
+
+
 def samples(train: Sequence[SceneImage], hold: np.ndarray, cfg: Mapping[str, Any]
-            ) -> Iterator[Sample]:
-    """The calibration images (module docstring), deterministic by ``cfg["seed"]``."""
+            ) -> Iterator[tuple[Sample, int]]:
+    """The calibration images (module docstring), deterministic by ``cfg["seed"]``, each
+    with its group: the held-out block (run of consecutive held-out images) it comes from;
+    the foreign images are dealt to the blocks in turn."""
     rng = np.random.default_rng(int(cfg["seed"]))
     # the view-wide kinds draw from their own stream: the crops stay those of maps before them
     rng_view = np.random.default_rng([int(cfg["seed"]), 1])
-    for i in hold:
+    rng_cam = np.random.default_rng([int(cfg["seed"]), 2])  # the other cameras, likewise
+    block = np.cumsum(np.diff(hold, prepend=hold[:1]) != 1) - 1
+    for i, b in zip(hold, block.tolist(), strict=True):
         im = train[int(i)]
         img = load_image(im.path)
-        yield "holdout", img, im.camera, im.cam_from_world
+        yield ("holdout", img, im.camera, im.cam_from_world), b
         for _ in range(int(cfg["crops_per_image"])):
             c_img, c_cam = crop_view(img, im.camera, rng, cfg["crop_fraction"])
-            yield "crop", c_img, c_cam, im.cam_from_world
+            yield ("crop", c_img, c_cam, im.cam_from_world), b
         for _ in range(int(cfg["degraded_per_image"])):
-            yield "degraded", degrade(img, rng_view, cfg), im.camera, im.cam_from_world
+            yield ("degraded", degrade(img, rng_view, cfg), im.camera, im.cam_from_world), b
         for _ in range(int(cfg["occluded_per_image"])):
-            yield ("occluded", occlude(img, rng_view, cfg["occlude_fraction"]), im.camera,
-                   im.cam_from_world)
+            yield (("occluded", occlude(img, rng_view, cfg["occlude_fraction"]), im.camera,
+                    im.cam_from_world), b)
         for _ in range(int(cfg["shuffles_per_image"])):
-            yield "shuffle", shuffle_tiles(img, int(cfg["tiles"]), rng), im.camera, None
-    for img, cam in foreign_images(int(cfg["foreign_images"]), train[0].camera):
-        yield "foreign", img, cam, None
+            yield ("shuffle", shuffle_tiles(img, int(cfg["tiles"]), rng), im.camera, None), b
+        for _ in range(int(cfg["zoomed_per_image"])):
+            z_img, z_cam = zoom_view(img, im.camera, rng_cam, cfg["zoom_magnification"])
+            yield ("zoomed", z_img, z_cam, im.cam_from_world), b
+        for _ in range(int(cfg["misreported_per_image"])):
+            yield (("misreported", img, misreported(im.camera, rng_cam, cfg["focal_error"]),
+                    im.cam_from_world), b)
+    groups = int(block.max()) + 1 if len(block) else 1
+    for j, (img, cam) in enumerate(foreign_images(int(cfg["foreign_images"]),
+                                                  train[0].camera)):
+        yield ("foreign", img, cam, None), j % groups
 
 
 def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingSet,
@@ -340,7 +389,7 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
     todo = list(samples(train, hold, ccfg))
     overrides = {"localize": {"min_confidence": 0.0},
                  "pose": {"min_inliers": int(ccfg["min_inliers"])}}
-    chunks = [[(img, cam) for _, img, cam, _ in todo[j:j + SAMPLES_PER_TASK]]
+    chunks = [[(img, cam) for (_, img, cam, _), _ in todo[j:j + SAMPLES_PER_TASK]]
               for j in range(0, len(todo), SAMPLES_PER_TASK)]
     say("calibration: localizing", 0.2)
     results = []
@@ -351,22 +400,28 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                         threads=2 if par.in_process else 1):
         results.extend(got)
         say("calibration: localizing", 0.2 + 0.8 * len(results) / len(todo))
-    qualities, good, pos_err, rot_err, kinds = [], [], [], [], []
-    for (kind, _, _, truth), (success, quality, pose) in zip(todo, results, strict=True):
-        pe, re_ = (pose_errors(truth, pose) if truth is not None else (math.inf, math.inf))
-        qualities.append(quality if success else None)
-        good.append(pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG)
-        pos_err.append(pe)
-        rot_err.append(re_)
-        kinds.append(kind)
-    g = np.array(good)
-    k = np.array(kinds)
+    kinds = [kind for (kind, _, _, _), _ in todo]
+    errors = [pose_errors(truth, pose) if truth is not None else (math.inf, math.inf)
+              for ((_, _, _, truth), _), (_, _, pose, _) in zip(todo, results, strict=True)]
+    bias = focal_bias(kinds, results, errors)
+    tol = float(cfg["localize"]["focal_tolerance"])
+    qualities: list[PoseQuality | None] = []
+    for success, quality, _, others in results:
+        # a refused pose counts as none (the calibration learns what the gate lets through),
+        # the focal check judged against the map's own focal offset
+        ok = quality is not None and others == 0 and (success or focal_warning(
+            quality.focal_offset, quality.focal_sigma, tol, bias) is None)
+        qualities.append(quality if ok else None)
+    good = [pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG for pe, re_ in errors]
+    g, k = np.array(good), np.array(kinds)
     per_kind = {name: {"images": int((k == name).sum()), "good": int(g[k == name].sum())}
                 for name in dict.fromkeys(kinds)}
-    cal = fit_calibration(qualities, g, np.array(pos_err), np.array(rot_err),
+    pos_err, rot_err = (np.array([e[j] for e in errors]) for j in (0, 1))
+    cal = fit_calibration(qualities, g, pos_err, rot_err,
                           float(ccfg["regularization"]), float(ccfg["max_false_success"]),
                           {"held_out_training_images": len(hold),
-                           "gap_training_images": len(gap), "samples": per_kind})
+                           "gap_training_images": len(gap), "samples": per_kind},
+                          groups=np.array([grp for _, grp in todo]))
     # every sample's evidence and outcome, for inspection and reliability plots
     records = [{"kind": kind, "good": bool(gd), "position_error_m": _num(pe),
                 "rotation_error_deg": _num(re_),
@@ -374,9 +429,26 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                 "features": q.features() if q is not None else None,
                 "position_sigma_m": _num(q.position_sigma_m) if q is not None else None,
                 "rotation_sigma_deg": _num(q.rotation_sigma_deg) if q is not None else None}
-               for kind, gd, pe, re_, q in zip(kinds, good, pos_err, rot_err, qualities,
-                                               strict=True)]
-    return replace(cal, stats=cal.stats | {"records": records})
+               for kind, gd, (pe, re_), q in zip(kinds, good, errors, qualities, strict=True)]
+    return replace(cal, stats=cal.stats | {"records": records}, focal_bias=bias)
+
+
+def focal_bias(kinds: Sequence[str], results: Sequence[tuple[bool, PoseQuality | None,
+                                                               Pose | None, int]],
+               errors: Sequence[tuple[float, float]]) -> float:
+    """The focal offset the map's own images fit (core.query.camera.exact_check): the median
+    over the whole-view calibration images sent with their own intrinsics (held out,
+    degraded, occluded) whose pose, refused or not, is good; 0 with fewer than
+    MIN_BIAS_SAMPLES, clipped to +-MAX_FOCAL_BIAS. Their intrinsics are the scan's and its
+    images' as written: an offset there is the map's (e.g. colour and depth not quite
+    registered), not the request's, and an exact request is judged against it."""
+    off = [q.focal_offset for kind, (_, q, _, _), (pe, re_) in zip(kinds, results, errors,
+                                                                   strict=True)
+           if kind in OWN_CAMERA and q is not None and math.isfinite(q.focal_offset)
+           and pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG]
+    if len(off) < MIN_BIAS_SAMPLES:
+        return 0.0
+    return float(np.clip(np.median(off), -MAX_FOCAL_BIAS, MAX_FOCAL_BIAS))
 
 
 def _num(v: float) -> float | None:

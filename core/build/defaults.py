@@ -39,6 +39,14 @@ CALIBRATE: dict[str, Any] = {
     "occluded_per_image": 3,
     "occlude_fraction": [0.4, 0.7],  # share of the image's area an occluder covers
     "shuffles_per_image": 1,
+    # other cameras than the scan's: a zoomed view (a crop of 1 / m of the side resampled to
+    # the full size) and the whole view sent with a focal length off by a relative error.
+    # Off: their wrong poses look like good ones to every evidence measured, and the threshold
+    # they set refuses most correct queries (docs/decisions/0024)
+    "zoomed_per_image": 0,
+    "zoom_magnification": [1.3, 2.5],
+    "misreported_per_image": 0,
+    "focal_error": [0.02, 0.12],
     "tiles": 8,                # shuffle grid: tiles x tiles blocks
     "foreign_images": 40,      # synthetic rooms of other seeds, 10 views per room
     # the pose stage's min_inliers while calibrating: below the query's (12), so that weakly

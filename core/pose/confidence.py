@@ -42,6 +42,7 @@ DEFINITION = (f"probability that the pose is within {GOOD_POSITION_M:g} m and "
               f"{GOOD_ROTATION_DEG:g} deg of the truth")
 HEURISTIC_THRESHOLD = 0.5  # success threshold of maps without a calibration
 GRID = 8  # coverage grid: GRID x GRID cells over the image
+MAX_FOCAL_BIAS = 0.1  # a map's own focal offset beyond this is not a bias to correct
 COVERAGE_QUANTILE = 0.68  # sigma scale: share of calibration errors within 1 sigma
 
 # feature name -> expected sign of its coefficient (more evidence, higher confidence)
@@ -53,6 +54,7 @@ FEATURES: dict[str, int] = {
     "mean_probability": +1,
     "log_rel_sigma": -1,
     "log_angular_spread": +1,
+    "log_guided_inliers": +1,
 }
 
 
@@ -76,6 +78,12 @@ class PoseQuality:
     rotation_sigma_deg: float
     median_depth_m: float
     angular_spread_rad: float = 0.0
+    # beyond the learned matches (core.query.localize.evidence): the guided refinement's
+    # inliers (0 without one) and, for an exact request, the focal offset its matches fit
+    # (fitted / sent - 1, NaN when not measured) with its relative standard error
+    guided_inliers: int = 0
+    focal_offset: float = math.nan
+    focal_sigma: float = math.nan
 
     def features(self) -> dict[str, float]:
         """The model's inputs, by name (``FEATURES``); all finite."""
@@ -88,6 +96,7 @@ class PoseQuality:
             "mean_probability": self.mean_probability,
             "log_rel_sigma": math.log(min(max(rel, 1e-9), 1e3)),
             "log_angular_spread": math.log(min(max(self.angular_spread_rad, 1e-4), math.pi)),
+            "log_guided_inliers": math.log(max(self.guided_inliers, 1)),
         }
 
 
@@ -187,6 +196,9 @@ class Calibration:
     stats: dict[str, Any] = field(default_factory=dict)
     position_sigma_floor_m: float = 0.0
     rotation_sigma_floor_deg: float = 0.0
+    # the focal offset the map's own held-out images fit (fitted / sent - 1): an exact
+    # request's focal check is judged against it (0 for maps calibrated before it)
+    focal_bias: float = 0.0
 
     def probability(self, q: PoseQuality) -> float:
         """Calibrated confidence in [0, 1] of one pose."""
@@ -223,7 +235,8 @@ class Calibration:
                 "position_sigma_scale": self.position_sigma_scale,
                 "rotation_sigma_scale": self.rotation_sigma_scale,
                 "position_sigma_floor_m": self.position_sigma_floor_m,
-                "rotation_sigma_floor_deg": self.rotation_sigma_floor_deg, "stats": self.stats}
+                "rotation_sigma_floor_deg": self.rotation_sigma_floor_deg,
+                "focal_bias": self.focal_bias, "stats": self.stats}
 
     @classmethod
     def from_dict(cls, d: object) -> Calibration:
@@ -245,9 +258,13 @@ class Calibration:
                   for key in ("position_sigma_floor_m", "rotation_sigma_floor_deg")]
         if min(floors) < 0:
             raise MapFormatError("map calibration: sigma floors must be >= 0")
+        bias = _floats(d, "focal_bias", 1)[0] if "focal_bias" in d else 0.0
+        if abs(bias) > MAX_FOCAL_BIAS:
+            raise MapFormatError(f"map calibration: focal_bias must be within "
+                                 f"+-{MAX_FOCAL_BIAS:g}")
         return cls(tuple(names), _floats(d, "mean", k), scale, _floats(d, "coef", k),
                    float(num[0][0]), float(num[1][0]), float(sig[0][0]), float(sig[1][0]),
-                   dict(d.get("stats") or {}), float(floors[0]), float(floors[1]))
+                   dict(d.get("stats") or {}), float(floors[0]), float(floors[1]), float(bias))
 
 
 def _fit_logistic(X: np.ndarray, y: np.ndarray, names: list[str], c: float
@@ -318,15 +335,19 @@ def fit_sigma(raw: np.ndarray, err: np.ndarray, quantile: float = COVERAGE_QUANT
 def fit_calibration(qualities: Sequence[PoseQuality | None], good: np.ndarray,
                     position_error_m: np.ndarray, rotation_error_deg: np.ndarray,
                     regularization: float = 1.0, max_false_success: float = 0.01,
-                    stats: Mapping[str, Any] | None = None) -> Calibration:
+                    stats: Mapping[str, Any] | None = None,
+                    groups: np.ndarray | None = None) -> Calibration:
     """Fit the confidence model on calibration samples: ``qualities`` (N,) (None = no pose),
     ``good`` (N,) bool (pose within the good thresholds of the truth; False for images not of
-    the scene), their errors (N,) (inf where unknown). Raises InvalidInputError when the
-    samples hold too few good or bad poses to fit."""
+    the scene), their errors (N,) (inf where unknown). With ``groups`` (N,) ints (e.g. the
+    held-out trajectory block a sample comes from) the success threshold and the trade-off
+    curve are chosen on out-of-fold confidences (``out_of_fold``): each sample scored by a
+    model fitted without its group, so the threshold is not chosen on the samples its model
+    fitted. Raises InvalidInputError when the samples hold too few good or bad poses to fit."""
     good = np.asarray(good, bool)
     has = np.array([q is not None for q in qualities], bool)
-    if len(qualities) != len(good):
-        raise InvalidInputError("qualities and good differ in length")
+    if len(qualities) != len(good) or (groups is not None and len(groups) != len(good)):
+        raise InvalidInputError("qualities, good and groups differ in length")
     posed = [q for q in qualities if q is not None]
     y = good[has]
     if y.sum() < 3 or (~y).sum() < 3:
@@ -339,22 +360,50 @@ def fit_calibration(qualities: Sequence[PoseQuality | None], good: np.ndarray,
     cal = Calibration(tuple(kept), mean, scale, coef, b, 0.5, 1.0, 1.0)
     conf = np.zeros(len(qualities))
     conf[has] = [cal.probability(q) for q in posed]
-    thr = success_threshold(conf, has & ~good, max_false_success)
+    judged, source = conf, "in-sample"
+    if groups is not None:
+        oof = out_of_fold(X, y, np.asarray(groups)[has], names, regularization)
+        if oof is not None:
+            judged, source = np.zeros(len(qualities)), "out-of-fold"
+            judged[has] = oof
+    thr = success_threshold(judged, has & ~good, max_false_success)
     ok = has & good & (conf >= thr)
     pos_raw = np.array([q.position_sigma_m if q is not None else np.nan for q in qualities])
     rot_raw = np.array([q.rotation_sigma_deg if q is not None else np.nan for q in qualities])
     pos_sig = fit_sigma(pos_raw[ok], np.asarray(position_error_m, float)[ok])
     rot_sig = fit_sigma(rot_raw[ok], np.asarray(rotation_error_deg, float)[ok])
-    success = has & (conf >= thr)
+    success = has & (judged >= thr)
     fsr = float(np.mean(~good[success])) if success.any() else 0.0
     info = {"n_images": len(qualities), "n_good": int(good.sum()),
-            "tradeoff": tradeoff_curve(conf, has, good, thr),
+            "tradeoff": tradeoff_curve(judged, has, good, thr), "threshold_from": source,
             "n_wrong_or_foreign": int((~good).sum()), "false_success_rate": fsr,
             "wrong_reaching_threshold": int((success & ~good).sum()),
-            "success_rate_good": float(np.mean(conf[good] >= thr)) if good.any() else 0.0,
+            "success_rate_good": float(np.mean(judged[good] >= thr)) if good.any() else 0.0,
             "max_false_success": max_false_success, **(stats or {})}
     return Calibration(tuple(kept), mean, scale, coef, b, thr, pos_sig[0], rot_sig[0], info,
                        pos_sig[1], rot_sig[1])
+
+
+def out_of_fold(X: np.ndarray, y: np.ndarray, groups: np.ndarray, names: list[str],
+                regularization: float) -> np.ndarray | None:
+    """Confidence (M,) of each posed sample (features ``X`` (M, F) named ``names``, label
+    ``y`` (M,)) from the model fitted on the other groups' samples; None when there are
+    fewer than 2 groups or a fold leaves fewer than 3 good or 3 wrong poses to fit."""
+    out = np.zeros(len(y))
+    labels = np.unique(groups)
+    if len(labels) < 2:
+        return None
+    for g in labels:
+        test = groups == g
+        yt = y[~test]
+        if yt.sum() < 3 or (~yt.astype(bool)).sum() < 3:
+            return None
+        kept, mean, scale, coef, b = _fit_logistic(X[~test], yt.astype(int), names,
+                                                   regularization)
+        cols = [names.index(k) for k in kept]
+        z = ((X[test][:, cols] - mean) / scale) @ coef + b
+        out[test] = 1.0 / (1.0 + np.exp(-np.clip(z, -700, 700)))
+    return out
 
 
 # the success thresholds a map's trade-off curve is reported at (and its own)
@@ -367,8 +416,9 @@ def tradeoff_curve(confidence: np.ndarray, has_pose: np.ndarray, good: np.ndarra
     ``TRADEOFF_THRESHOLDS`` (and ``own``, the map's), the share of the good poses that
     succeed (``success_rate_good``) and of the successes that are wrong
     (``false_success_rate``, 0 with no success), from each sample's ``confidence`` (N,),
-    whether it has a pose (N,) and whether that pose is good (N,). In-sample: the model was
-    fitted on these samples (bench/bench_calibration.py measures held-out data)."""
+    whether it has a pose (N,) and whether that pose is good (N,). fit_calibration passes
+    out-of-fold confidences where it can (``stats["threshold_from"]``), else the model's own
+    on the samples it fitted (bench/bench_outofmap.py measures held-out queries)."""
     conf = np.asarray(confidence, float)
     has, good = np.asarray(has_pose, bool), np.asarray(good, bool)
     out = []

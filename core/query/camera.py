@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -26,6 +26,8 @@ from core.query.result import CameraEstimate, IntrinsicsMode
 
 # fewest guided matches a camera is fitted (recalibrate) or checked (camera_check) on
 MIN_GUIDED = 20
+# fewest learned inliers the focal check fits on (else on the guided matches)
+MIN_LEARNED = 15
 # the checks fit on at most this many guided matches (evenly strided): a focal length or
 # principal point off by the tolerances shows in a few hundred as in all, at a fraction of
 # the time
@@ -134,21 +136,36 @@ def camera_estimate(mt: Matches) -> CameraEstimate:
     return CameraEstimate(mt.input_camera, mt.k1, mt.focal_sigma_px * float(mt.scale[0]))
 
 
+def focal_warning(offset: float, sigma: float, tolerance: float, bias: float = 0.0
+                  ) -> str | None:
+    """The warning of a focal length the matches fit ``offset`` (fitted / sent - 1) from the
+    sent one, with relative standard error ``sigma``: more than ``tolerance`` from ``bias``
+    (the offset the map's own images fit, core.pose.confidence.Calibration.focal_bias) and
+    4 sigma; None when they agree or the check is off (tolerance 0)."""
+    rel = offset - bias
+    if not (tolerance > 0 and math.isfinite(rel) and abs(rel) > tolerance
+            and abs(rel) > 4 * sigma):
+        return None
+    own = f" ({100 * bias:+.1f} % is this map's own)" if bias else ""
+    return (f"the matches fit a focal length {100 * offset:+.1f} % from the sent one{own}: "
+            "the intrinsics look wrong, so the pose is not trusted (send "
+            "intrinsics=approximate to estimate them with the pose)")
+
+
 def camera_warnings(fitted: Camera, focal_sigma: float, principal_sigma: float, sent: Camera,
-                    cfg: Mapping[str, Any], focal: bool) -> tuple[str, ...]:
+                    cfg: Mapping[str, Any], focal: bool, focal_bias: float = 0.0
+                    ) -> tuple[str, ...]:
     """What a camera fitted to the matches says against the ``sent`` one (both in the same
-    pixels): with ``focal``, a focal length more than ``localize.focal_tolerance`` (relative)
-    and 4 sigma away; a principal point more than ``localize.principal_tolerance`` (of the
-    longer side) and 4 sigma away."""
+    pixels): with ``focal``, ``focal_warning`` (``localize.focal_tolerance``, ``focal_bias``);
+    a principal point more than ``localize.principal_tolerance`` (of the longer side) and 4
+    sigma away."""
     lcfg = cfg["localize"]
     out = []
-    tol = float(lcfg["focal_tolerance"])
-    rel = fitted.fx / sent.fx - 1.0
-    sig = focal_sigma / sent.fx
-    if focal and tol > 0 and abs(rel) > tol and abs(rel) > 4 * sig:
-        out.append(f"the matches fit a focal length {100 * rel:+.1f} % from the sent one: "
-                   "the intrinsics look wrong, so the pose is not trusted (send "
-                   "intrinsics=approximate to estimate them with the pose)")
+    if focal:
+        w = focal_warning(fitted.fx / sent.fx - 1.0, focal_sigma / sent.fx,
+                          float(lcfg["focal_tolerance"]), focal_bias)
+        if w is not None:
+            out.append(w)
     ptol = float(lcfg["principal_tolerance"]) * max(sent.width, sent.height)
     moved = math.hypot(fitted.cx - sent.cx, fitted.cy - sent.cy)
     if ptol > 0 and moved > ptol and moved > 4 * principal_sigma:
@@ -159,19 +176,31 @@ def camera_warnings(fitted: Camera, focal_sigma: float, principal_sigma: float, 
     return tuple(out)
 
 
-def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, Any]
-                ) -> tuple[str, ...]:
+@dataclass(frozen=True)
+class CameraCheck:
+    """What an exact request's matches say of its intrinsics: ``warnings`` (empty when they
+    agree), the focal offset they fit (fitted fx / sent fx - 1, NaN when not measured) and
+    its relative standard error."""
+
+    warnings: tuple[str, ...] = ()
+    focal_offset: float = math.nan
+    focal_sigma: float = math.nan
+
+
+def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, Any],
+                focal_bias: float = 0.0) -> CameraCheck:
     """``camera_warnings`` of a request whose intrinsics are exact: focal length and principal
     point fitted to the guided matches around its pose (the sent intrinsics as the start, no
     prior on the focal). Beyond half the focal tolerance the guided matching is repeated under
     the fitted camera (with map ``m``) and refitted: matches made under the sent focal length
-    favour it. Empty when they agree, the checks are off or there are too few guided
-    matches."""
+    favour it. The focal offset is then the learned matches' (with at least MIN_LEARNED
+    inliers), judged against ``focal_bias`` (the map's own). No warnings (and a NaN offset)
+    when the checks are off or there are too few guided matches."""
     lcfg = cfg["localize"]
     kidx, X = ref.keypoint_index, ref.points3d
     off = float(lcfg["focal_tolerance"]) <= 0 and float(lcfg["principal_tolerance"]) <= 0
     if off or kidx is None or X is None or len(kidx) < MIN_GUIDED or mt.features is None:
-        return ()
+        return CameraCheck()
     rthr = _refine_threshold(mt, cfg)
     opts: dict[str, Any] = {"estimate_k1": False, "rounds": 2}
     kidx, X = _strided(kidx, X)
@@ -187,9 +216,19 @@ def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, A
             fit = fit_camera(again.cam_from_world, kp[kidx], X, fit.camera, threshold_px=rthr,
                              **opts)
     if fit.num_inliers < MIN_GUIDED:
-        return ()
-    out = camera_warnings(fit.camera, fit.focal_sigma_px, math.nan, mt.camera, cfg, focal=True)
-    return out + principal_check(mt, kp[kidx], X, fit, cfg, mt.camera, m)
+        return CameraCheck()
+    # the focal length is judged on the learned matches where they suffice: made by the
+    # descriptors alone, they do not favour the sent focal as matches guided by it do (a
+    # focal sent 10 % long fitted 1-7 % off on the guided matches, 9-10 % on the learned)
+    learned = fit_camera(ref.cam_from_world, mt.points2d, mt.points3d, mt.camera,
+                         threshold_px=float(cfg["pose"]["threshold_px"]), estimate_k1=False,
+                         rounds=3)
+    focal_fit = learned if learned.num_inliers >= MIN_LEARNED else fit
+    out = camera_warnings(focal_fit.camera, focal_fit.focal_sigma_px, math.nan, mt.camera, cfg,
+                          focal=True, focal_bias=focal_bias)
+    return CameraCheck(out + principal_check(mt, kp[kidx], X, fit, cfg, mt.camera, m),
+                       focal_fit.camera.fx / mt.camera.fx - 1.0,
+                       focal_fit.focal_sigma_px / mt.camera.fx)
 
 
 def principal_check(mt: Matches, uv: np.ndarray, X: np.ndarray, fit: CameraFit,
@@ -240,5 +279,6 @@ def estimate_check(mt: Matches, ref: Refinement | None, cfg: Mapping[str, Any], 
     return principal_check(mt, raw[kidx], X, start, cfg, sent, m)
 
 
-__all__ = ["camera_estimate", "camera_warnings", "estimate_check", "exact_check",
+__all__ = ["CameraCheck", "camera_estimate", "camera_warnings", "estimate_check",
+           "exact_check", "focal_warning",
            "principal_check", "recalibrate", "self_calibrate"]

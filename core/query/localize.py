@@ -27,7 +27,9 @@ from core.matching.matcher import two_way_best
 from core.pose.confidence import HEURISTIC_THRESHOLD, PoseQuality, pose_quality
 from core.pose.estimate import PoseEstimate, estimate_pose, pose_confidence
 from core.pose.prior import PosePrior
+from core.pose.refine import Refinement
 from core.query.camera import (
+    CameraCheck,
     camera_estimate,
     camera_warnings,
     estimate_check,
@@ -323,19 +325,22 @@ def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str,
                           reason="the refined pose lies outside the prior")
     pose = ref.cam_from_world if ref is not None else est.cam_from_world
     inl2d = unscale_pixels(mt.points2d[est.inliers], mt.input_camera, mt.camera)  # caller's px
-    q = pose_quality(pose, mt.points2d, mt.points3d, mt.probability, mt.camera, thr)
+    estimate = None if mode == "exact" else camera_estimate(mt)
+    check = CameraCheck()
+    if estimate is None and ref is not None:
+        bias = m.calibration.focal_bias if m.calibration is not None else 0.0
+        check = exact_check(m, mt, ref, cfg, bias)
+    q = replace(pose_quality(pose, mt.points2d, mt.points3d, mt.probability, mt.camera, thr),
+                **evidence(ref, check))
     conf, model, gate, (sig_p, sig_r) = judge(m, q, est, n_match,
                                                 cfg["localize"]["min_confidence"])
-    estimate = None if mode == "exact" else camera_estimate(mt)
-    warnings: tuple[str, ...] = ()
+    warnings: tuple[str, ...] = check.warnings
     if estimate is not None:  # the focal length's uncertainty moves the camera along its axis
         rel = estimate.focal_sigma_px / estimate.camera.fx
         if math.isfinite(rel) and sig_p is not None and math.isfinite(q.median_depth_m):
             sig_p = math.hypot(sig_p, q.median_depth_m * rel)
         warnings = camera_warnings(mt.camera, mt.focal_sigma_px, mt.principal_sigma_px, sent,
                                    cfg, focal=False) or estimate_check(mt, ref, cfg, sent, m)
-    elif ref is not None:
-        warnings = exact_check(m, mt, ref, cfg)
     lap("confidence")
     # a refused pose is returned too, with success false and why (the client may take it
     # at its own risk, e.g. with a lower min_confidence of its own)
@@ -346,6 +351,13 @@ def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str,
     return LocalizationResult(
         why is None, pose, n_kp, n_scored, n_match, est.num_inliers, conf, why, t, inl2d,
         mt.points3d[est.inliers], ref, q, model, gate, sig_p, sig_r, estimate, warnings)
+
+
+def evidence(ref: Refinement | None, check: CameraCheck) -> dict[str, Any]:
+    """The PoseQuality fields beyond the learned matches: the guided refinement's inliers
+    (0 without one) and the focal offset of ``check`` with its standard error."""
+    return {"guided_inliers": ref.num_inliers if ref is not None else 0,
+            "focal_offset": check.focal_offset, "focal_sigma": check.focal_sigma}
 
 
 def judge(m: Map, q: PoseQuality, est: PoseEstimate, num_matches: int,

@@ -111,8 +111,8 @@ def test_new_kinds_leave_the_crops_and_shuffles_as_before(train: list[SceneImage
     base = DEFAULT_CONFIG | {"min_holdout": 4, "foreign_images": 0, "degraded_per_image": 0,
                              "occluded_per_image": 0}
     more = base | {"degraded_per_image": 2, "occluded_per_image": 1}
-    a = list(samples(train, hold, base))
-    b = list(samples(train, hold, more))
+    a = [s for s, _ in samples(train, hold, base)]
+    b = [s for s, _ in samples(train, hold, more)]
     kinds = [k for k, *_ in b]
     assert kinds.count("degraded") == 2 * len(hold)
     assert kinds.count("occluded") == len(hold)
@@ -130,6 +130,32 @@ def test_new_kinds_leave_the_crops_and_shuffles_as_before(train: list[SceneImage
             assert img.shape == (120, 160, 3)
 
 
+def test_other_cameras_are_the_held_out_view_through_another_camera(train: list[SceneImage]):
+    cfg = DEFAULT_CONFIG | {"min_holdout": 4, "foreign_images": 3, "zoomed_per_image": 2,
+                            "misreported_per_image": 2}
+    hold = holdout_indices(len(train), cfg)
+    got = list(samples(train, hold, cfg))
+    by_kind: dict[str, list] = {}
+    for (kind, img, cam, pose), group in got:
+        by_kind.setdefault(kind, []).append((img, cam, pose, group))
+    assert len(by_kind["zoomed"]) == 2 * len(hold) == len(by_kind["misreported"])
+    lo, hi = cfg["zoom_magnification"]
+    for img, cam, pose, _ in by_kind["zoomed"]:
+        assert img.shape == (120, 160, 3)
+        assert pose is not None
+        assert lo - 1e-9 <= cam.fx / CAM.fx <= hi + 1e-9  # magnified, same size
+        assert (cam.width, cam.height) == (CAM.width, CAM.height)
+    for _, cam, _, _ in by_kind["misreported"]:
+        err = abs(cam.fx / CAM.fx - 1.0)
+        assert cfg["focal_error"][0] - 1e-9 <= err <= cfg["focal_error"][1] + 1e-9
+        assert (cam.cx, cam.cy) == (CAM.cx, CAM.cy)
+    # groups: one per run of consecutive held-out images; the foreign images dealt to them
+    runs = 1 + int(np.sum(np.diff(hold) != 1))
+    groups = {g for (kind, *_), g in got if kind != "foreign"}
+    assert groups == set(range(runs))
+    assert [g for (kind, *_), g in got if kind == "foreign"] == [j % runs for j in range(3)]
+
+
 @pytest.mark.parametrize("bad", [
     {"degrade_blur_px": [3.0, 1.0]}, {"degrade_exposure": [0.0, 0.5]},
     {"occlude_fraction": [0.5, 1.0]}, {"occlude_fraction": "half"},
@@ -142,3 +168,27 @@ def test_unusable_options_are_refused(bad: dict[str, object]):
     with pytest.raises(InvalidInputError):
         check_config(DEFAULT_CONFIG | bad)
     check_config(DEFAULT_CONFIG)
+
+
+def test_focal_bias_is_the_own_cameras_good_poses_median() -> None:
+    from core.build.calibrate import MIN_BIAS_SAMPLES, focal_bias
+    from core.pose.confidence import MAX_FOCAL_BIAS, PoseQuality
+
+    def q(off: float) -> PoseQuality:
+        return PoseQuality(50, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, focal_offset=off)
+
+    offs = [-0.05, -0.048, -0.052, -0.049, -0.051, -0.047]
+    kinds = ["holdout", "degraded", "occluded"] * 2
+    results = [(True, q(o), None, 0) for o in offs]
+    good = [(0.02, 1.0)] * len(offs)
+    assert focal_bias(kinds, results, good) == pytest.approx(-0.0495)
+    # crops, zoomed and misreported views and wrong poses do not count
+    more_kinds = [*kinds, "crop", "misreported", "holdout"]
+    more = results + [(True, q(0.3), None, 0)] * 3
+    assert focal_bias(more_kinds, more, [*good, (0.02, 1.0), (0.02, 1.0), (0.5, 9.0)]) == \
+        pytest.approx(-0.0495)
+    # too few, or beyond the bound
+    few = MIN_BIAS_SAMPLES - 1
+    assert focal_bias(kinds[:few], results[:few], good[:few]) == 0.0
+    far = [(True, q(-0.3), None, 0)] * len(offs)
+    assert focal_bias(kinds, far, good) == -MAX_FOCAL_BIAS

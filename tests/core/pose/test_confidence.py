@@ -207,9 +207,51 @@ def test_calibration_round_trips_and_rejects_malformed():
     for bad in ({"features": ["nope"]}, {**cal.to_dict(), "coef": [1.0]},
                 {**cal.to_dict(), "scale": [0.0] * len(cal.features)},
                 {**cal.to_dict(), "success_threshold": 2.0},
-                {**cal.to_dict(), "position_sigma_floor_m": -0.01}, [1, 2]):
+                {**cal.to_dict(), "position_sigma_floor_m": -0.01},
+                {**cal.to_dict(), "focal_bias": 0.3}, {**cal.to_dict(), "focal_bias": "x"},
+                [1, 2]):
         with pytest.raises(MapFormatError):
             Calibration.from_dict(bad)
+    # the map's own focal offset: stored, and 0 for maps calibrated before it
+    biased = Calibration.from_dict({**cal.to_dict(), "focal_bias": -0.05})
+    assert biased.focal_bias == -0.05
+    assert Calibration.from_dict(biased.to_dict()).focal_bias == -0.05
+    assert Calibration.from_dict({k: v for k, v in cal.to_dict().items()
+                                  if k != "focal_bias"}).focal_bias == 0.0
+
+
+def test_threshold_is_chosen_on_samples_the_model_did_not_fit():
+    rng = np.random.default_rng(8)
+    qs, good = _samples(rng, 300)
+    err = np.where(good, 0.02, np.inf)
+    groups = np.arange(300) % 3
+    cal = fit_calibration(qs, good, err, err, groups=groups)
+    assert cal.stats["threshold_from"] == "out-of-fold"
+    # the same confidences the threshold was chosen on, by hand: each third scored by the
+    # model of the other two
+    from core.pose.confidence import out_of_fold, success_threshold
+
+    X = np.array([[q.features()[k] for k in FEATURES] for q in qs])
+    oof = out_of_fold(X, good.astype(int), groups, list(FEATURES), 1.0)
+    assert oof is not None
+    assert cal.success_threshold == success_threshold(oof, ~good, 0.01)
+    insample = fit_calibration(qs, good, err, err)
+    assert insample.stats["threshold_from"] == "in-sample"
+    assert np.array_equal(insample.coef, cal.coef)  # one model: only the threshold differs
+    # one group, or a fold without wrong poses to fit: in-sample
+    assert fit_calibration(qs, good, err, err, groups=np.zeros(300, int)).stats[
+        "threshold_from"] == "in-sample"
+    with pytest.raises(InvalidInputError, match="length"):
+        fit_calibration(qs, good, err, err, groups=np.zeros(5, int))
+
+
+def test_guided_inliers_are_evidence():
+    few = PoseQuality(40, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, 0.2, guided_inliers=30)
+    many = PoseQuality(40, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, 0.2, guided_inliers=600)
+    assert many.features()["log_guided_inliers"] > few.features()["log_guided_inliers"]
+    assert FEATURES["log_guided_inliers"] == +1
+    assert PoseQuality(40, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0).features()[
+        "log_guided_inliers"] == 0.0  # no refinement: log(1)
 
 
 def test_fit_needs_good_and_wrong_poses():

@@ -4,6 +4,7 @@ resampled to the map's pixel size."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -79,9 +80,28 @@ def test_approximate_focal_is_estimated_and_exact_is_kept(small: tuple[Path, Pat
     assert exact.warnings
     assert "focal length" in exact.warnings[0]
     assert exact.reason == exact.warnings[0]
+    # the offset the matches fit is evidence of the pose: 1 / 1.06 - 1 = -5.7 %
+    assert exact.quality is not None
+    assert exact.quality.focal_offset == pytest.approx(1 / 1.06 - 1, abs=0.015)
+    assert 0 < exact.quality.focal_sigma < 0.01
+    assert exact.quality.guided_inliers > exact.quality.num_inliers
     doc = approx.to_dict()
     assert doc["estimated_intrinsics"]["source"] == "estimated"
     assert exact.to_dict()["estimated_intrinsics"] is None
+
+
+def test_the_focal_check_is_judged_against_the_maps_own_offset() -> None:
+    from core.query.camera import focal_warning
+
+    # a map whose own images fit 5 % short (colour and depth not quite registered)
+    assert focal_warning(-0.052, 0.005, 0.04) is not None
+    assert focal_warning(-0.052, 0.005, 0.04, bias=-0.05) is None
+    got = focal_warning(+0.02, 0.005, 0.04, bias=-0.05)  # 7 % from the map's own
+    assert got is not None
+    assert "-5.0 % is this map's own" in got
+    assert focal_warning(-0.2, 0.06, 0.04) is None  # within 4 sigma: not determined
+    assert focal_warning(-0.2, 0.01, 0.0) is None  # the check is off
+    assert focal_warning(math.nan, 0.01, 0.04) is None  # not measured
 
 
 def test_as_captured_exact_queries_pass_the_focal_check(small: tuple[Path, Path]) -> None:
