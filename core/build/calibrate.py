@@ -61,11 +61,13 @@ from core.pose.confidence import (
     GOOD_POSITION_M,
     GOOD_ROTATION_DEG,
     MAX_FOCAL_BIAS,
+    MAX_K1_BIAS,
     Calibration,
+    OwnCamera,
     PoseQuality,
     fit_calibration,
 )
-from core.query.camera import focal_warning
+from core.query.camera import focal_warning, k1_warning
 
 FOREIGN_SEED = 500  # synthetic room seeds used here start at this (bench/ uses >= 1000)
 VIEWS_PER_ROOM = 10
@@ -200,9 +202,9 @@ def fold_arrays(fm: Map) -> dict[str, Any]:
 def _localize_task(chunk: Sequence[tuple[np.ndarray, Camera]], fold: Mapping[str, Any],
                    overrides: Mapping[str, Any]
                    ) -> list[tuple[bool, PoseQuality | None, Pose | None, int]]:
-    """(success, evidence, pose, warnings other than the focal one) of each calibration image
-    of ``chunk`` in the fold map (rebuilt from ``fold_arrays``: the same map in this process
-    or in a worker); the pose also where it was refused."""
+    """(success, evidence, pose, warnings other than the focal and k1 ones) of each
+    calibration image of ``chunk`` in the fold map (rebuilt from ``fold_arrays``: the same
+    map in this process or in a worker); the pose also where it was refused."""
     from core.query.localize import localize_image
 
     cand = fold["candidates"]
@@ -211,13 +213,13 @@ def _localize_task(chunk: Sequence[tuple[np.ndarray, Camera]], fold: Mapping[str
              fold["descriptors"], DescriptorMatcher.from_arrays(fold["matcher"], fold["report"]),
              CandidateIndex.from_arrays(cand, fold["config"]["candidates"]) if cand else None,
              LiftedFeatures.from_arrays(lifted) if lifted is not None else None)
-    tol = float(fold["config"]["localize"]["focal_tolerance"])
+    lcfg = fold["config"]["localize"]
     out = []
     for img, cam in chunk:
         res = localize_image(fm, img, cam, overrides)
         q = res.quality
-        focal = q is not None and focal_warning(q.focal_offset, q.focal_sigma, tol) is not None
-        out.append((res.success, q, res.cam_from_world, len(res.warnings) - int(focal)))
+        own = 0 if q is None else own_camera_warnings(q, lcfg, OwnCamera())
+        out.append((res.success, q, res.cam_from_world, len(res.warnings) - own))
     return out
 
 
@@ -403,15 +405,16 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
     kinds = [kind for (kind, _, _, _), _ in todo]
     errors = [pose_errors(truth, pose) if truth is not None else (math.inf, math.inf)
               for ((_, _, _, truth), _), (_, _, pose, _) in zip(todo, results, strict=True)]
-    bias = focal_bias(kinds, results, errors)
-    tol = float(cfg["localize"]["focal_tolerance"])
+    own = OwnCamera(*(own_offset(kinds, results, errors, name, bound) for name, bound in (
+        ("focal_offset", MAX_FOCAL_BIAS), ("guided_focal_offset", MAX_FOCAL_BIAS),
+        ("k1", MAX_K1_BIAS))))
     qualities: list[PoseQuality | None] = []
-    for success, quality, _, others in results:
+    for success, q, _, others in results:
         # a refused pose counts as none (the calibration learns what the gate lets through),
-        # the focal check judged against the map's own focal offset
-        ok = quality is not None and others == 0 and (success or focal_warning(
-            quality.focal_offset, quality.focal_sigma, tol, bias) is None)
-        qualities.append(quality if ok else None)
+        # the focal and k1 checks judged against the map's own offsets
+        ok = q is not None and others == 0 and (
+            success or own_camera_warnings(q, cfg["localize"], own) == 0)
+        qualities.append(q if ok else None)
     good = [pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG for pe, re_ in errors]
     g, k = np.array(good), np.array(kinds)
     per_kind = {name: {"images": int((k == name).sum()), "good": int(g[k == name].sum())}
@@ -430,25 +433,39 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                 "position_sigma_m": _num(q.position_sigma_m) if q is not None else None,
                 "rotation_sigma_deg": _num(q.rotation_sigma_deg) if q is not None else None}
                for kind, gd, (pe, re_), q in zip(kinds, good, errors, qualities, strict=True)]
-    return replace(cal, stats=cal.stats | {"records": records}, focal_bias=bias)
+    return replace(cal, stats=cal.stats | {"records": records}, focal_bias=own.focal_offset,
+                   guided_focal_bias=own.guided_focal_offset, k1_bias=own.k1)
 
 
-def focal_bias(kinds: Sequence[str], results: Sequence[tuple[bool, PoseQuality | None,
+def own_camera_warnings(q: PoseQuality, lcfg: Mapping[str, Any], own: OwnCamera) -> int:
+    """How many of the warnings core.query.camera.exact_check gives from ``q``'s focal and
+    k1 fits (``localize`` config ``lcfg``) when judged against ``own``: one for the focal
+    length (either fit), one for k1."""
+    tol = float(lcfg["focal_tolerance"])
+    focal = (focal_warning(q.focal_offset, q.focal_sigma, tol, own.focal_offset) is not None
+             or focal_warning(q.guided_focal_offset, q.guided_focal_sigma, tol,
+                              own.guided_focal_offset) is not None)
+    radial = k1_warning(q.k1, q.k1_sigma, float(lcfg["k1_tolerance"]), own.k1) is not None
+    return int(focal) + int(radial)
+
+
+def own_offset(kinds: Sequence[str], results: Sequence[tuple[bool, PoseQuality | None,
                                                                Pose | None, int]],
-               errors: Sequence[tuple[float, float]]) -> float:
-    """The focal offset the map's own images fit (core.query.camera.exact_check): the median
-    over the whole-view calibration images sent with their own intrinsics (held out,
-    degraded, occluded) whose pose, refused or not, is good; 0 with fewer than
-    MIN_BIAS_SAMPLES, clipped to +-MAX_FOCAL_BIAS. Their intrinsics are the scan's and its
-    images' as written: an offset there is the map's (e.g. colour and depth not quite
-    registered), not the request's, and an exact request is judged against it."""
-    off = [q.focal_offset for kind, (_, q, _, _), (pe, re_) in zip(kinds, results, errors,
-                                                                   strict=True)
-           if kind in OWN_CAMERA and q is not None and math.isfinite(q.focal_offset)
+               errors: Sequence[tuple[float, float]], name: str, bound: float) -> float:
+    """What the map's own images fit of the intrinsics check's ``name`` (``focal_offset`` or
+    ``k1``, core.query.camera.exact_check): the median over the whole-view calibration images
+    sent with their own intrinsics (held out, degraded, occluded) whose pose, refused or not,
+    is good; 0 with fewer than MIN_BIAS_SAMPLES, clipped to +-``bound``. Their intrinsics are
+    the scan's and its images' as written: an offset there is the map's (e.g. colour and
+    depth not quite registered, a lens distortion nobody wrote down), not the request's, and
+    an exact request is judged against it."""
+    off = [getattr(q, name) for kind, (_, q, _, _), (pe, re_) in zip(kinds, results, errors,
+                                                                     strict=True)
+           if kind in OWN_CAMERA and q is not None and math.isfinite(getattr(q, name))
            and pe <= GOOD_POSITION_M and re_ <= GOOD_ROTATION_DEG]
     if len(off) < MIN_BIAS_SAMPLES:
         return 0.0
-    return float(np.clip(np.median(off), -MAX_FOCAL_BIAS, MAX_FOCAL_BIAS))
+    return float(np.clip(np.median(off), -bound, bound))
 
 
 def _num(v: float) -> float | None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from core.geometry import Camera, Pose
 from core.map.mapio import Map
+from core.pose.confidence import OwnCamera
 from core.pose.estimate import PoseEstimate, estimate_pose
 from core.pose.prior import PosePrior
 from core.pose.refine import Refinement
@@ -152,6 +153,18 @@ def focal_warning(offset: float, sigma: float, tolerance: float, bias: float = 0
             "intrinsics=approximate to estimate them with the pose)")
 
 
+def k1_warning(k1: float, sigma: float, tolerance: float, bias: float = 0.0) -> str | None:
+    """The warning of a radial distortion ``k1`` (with standard error ``sigma``) the matches
+    of an exact request fit: more than ``tolerance`` from ``bias`` (the map's own images',
+    core.pose.confidence.Calibration.k1_bias) and 4 sigma; None when they agree or the check
+    is off (tolerance 0)."""
+    d = k1 - bias
+    if not (tolerance > 0 and math.isfinite(d) and abs(d) > tolerance and abs(d) > 4 * sigma):
+        return None
+    return (f"the matches fit a radial distortion k1 = {k1:+.2f} the request did not send: the "
+            "pose is not trusted (send the lens's distortion, or intrinsics=approximate)")
+
+
 def camera_warnings(fitted: Camera, focal_sigma: float, principal_sigma: float, sent: Camera,
                     cfg: Mapping[str, Any], focal: bool, focal_bias: float = 0.0
                     ) -> tuple[str, ...]:
@@ -185,20 +198,27 @@ class CameraCheck:
     warnings: tuple[str, ...] = ()
     focal_offset: float = math.nan
     focal_sigma: float = math.nan
+    k1: float = math.nan  # the radial distortion the matches fit, and its standard error
+    k1_sigma: float = math.nan
+    guided_focal_offset: float = math.nan  # the focal offset the guided matches fit
+    guided_focal_sigma: float = math.nan
 
 
 def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, Any],
-                focal_bias: float = 0.0) -> CameraCheck:
+                own: OwnCamera | None = None) -> CameraCheck:
     """``camera_warnings`` of a request whose intrinsics are exact: focal length and principal
     point fitted to the guided matches around its pose (the sent intrinsics as the start, no
     prior on the focal). Beyond half the focal tolerance the guided matching is repeated under
     the fitted camera (with map ``m``) and refitted: matches made under the sent focal length
-    favour it. The focal offset is then the learned matches' (with at least MIN_LEARNED
-    inliers), judged against ``focal_bias`` (the map's own). No warnings (and a NaN offset)
-    when the checks are off or there are too few guided matches."""
+    favour it. The learned matches are fitted too (with at least MIN_LEARNED inliers; with
+    k1, which is checked: ``k1_warning``): made by the descriptors alone, they do not favour
+    the sent focal. A focal warning when either fit disagrees, each judged against what the
+    map's own images fit (``own``). No warnings (and NaN offsets) when the checks are off or
+    there are too few guided matches."""
     lcfg = cfg["localize"]
     kidx, X = ref.keypoint_index, ref.points3d
-    off = float(lcfg["focal_tolerance"]) <= 0 and float(lcfg["principal_tolerance"]) <= 0
+    off = all(float(lcfg[k]) <= 0 for k in ("focal_tolerance", "k1_tolerance",
+                                             "principal_tolerance"))
     if off or kidx is None or X is None or len(kidx) < MIN_GUIDED or mt.features is None:
         return CameraCheck()
     rthr = _refine_threshold(mt, cfg)
@@ -221,14 +241,22 @@ def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, A
     # descriptors alone, they do not favour the sent focal as matches guided by it do (a
     # focal sent 10 % long fitted 1-7 % off on the guided matches, 9-10 % on the learned)
     learned = fit_camera(ref.cam_from_world, mt.points2d, mt.points3d, mt.camera,
-                         threshold_px=float(cfg["pose"]["threshold_px"]), estimate_k1=False,
+                         threshold_px=float(cfg["pose"]["threshold_px"]), estimate_k1=True,
                          rounds=3)
-    focal_fit = learned if learned.num_inliers >= MIN_LEARNED else fit
-    out = camera_warnings(focal_fit.camera, focal_fit.focal_sigma_px, math.nan, mt.camera, cfg,
-                          focal=True, focal_bias=focal_bias)
-    return CameraCheck(out + principal_check(mt, kp[kidx], X, fit, cfg, mt.camera, m),
-                       focal_fit.camera.fx / mt.camera.fx - 1.0,
-                       focal_fit.focal_sigma_px / mt.camera.fx)
+    own = own or OwnCamera()
+    nan = math.nan
+    enough = learned.num_inliers >= MIN_LEARNED
+    rel = (learned.camera.fx / mt.camera.fx - 1.0, learned.focal_sigma_px / mt.camera.fx,
+           learned.k1, learned.k1_sigma) if enough else (nan, nan, nan, nan)
+    guided = (fit.camera.fx / mt.camera.fx - 1.0, fit.focal_sigma_px / mt.camera.fx)
+    tol = float(lcfg["focal_tolerance"])
+    out = [w for w in (focal_warning(rel[0], rel[1], tol, own.focal_offset),
+                       k1_warning(rel[2], rel[3], float(lcfg["k1_tolerance"]), own.k1)) if w]
+    if not out or "focal" not in out[0]:
+        w = focal_warning(*guided, tol, own.guided_focal_offset)
+        out = ([w] if w else []) + out
+    return CameraCheck(tuple(out) + principal_check(mt, kp[kidx], X, fit, cfg, mt.camera, m),
+                       rel[0], rel[1], rel[2], rel[3], *guided)
 
 
 def principal_check(mt: Matches, uv: np.ndarray, X: np.ndarray, fit: CameraFit,
@@ -280,5 +308,5 @@ def estimate_check(mt: Matches, ref: Refinement | None, cfg: Mapping[str, Any], 
 
 
 __all__ = ["CameraCheck", "camera_estimate", "camera_warnings", "estimate_check",
-           "exact_check", "focal_warning",
+           "exact_check", "focal_warning", "k1_warning",
            "principal_check", "recalibrate", "self_calibrate"]

@@ -33,9 +33,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # 4 sigma) from the sent one: a warning and no success (a rotated photo sent with the
     # stored pixels' cx, cy); 0 = off
     "principal_tolerance": 0.08,
-    # intrinsics "exact": a pose whose guided matches fit a focal length more than this far
+    # intrinsics "exact": a pose whose matches fit a focal length more than this far
     # (relative, and 4 sigma) from the sent one is not a success, with a warning (0 = off)
     "focal_tolerance": 0.04,
+    # ... nor one whose matches fit a radial distortion k1 this far (and 4 sigma) from the
+    # map's own images' (a strong lens distortion the request did not send; 0 = off)
+    "k1_tolerance": 0.15,
     # confidence a pose needs to be a success; None = the map's calibrated threshold
     # (core.build.calibrate), or 0.5 for maps without a calibration
     "min_confidence": None,
@@ -47,7 +50,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
 # the bounds check_config enforces on the camera options (SCHEMA declares the same)
 CAMERA_BOUNDS: dict[str, tuple[float, float]] = {
     "max_upscale": (1.0, 8.0), "focal_prior_sigma": (1e-4, 10.0), "k1_prior_sigma": (1e-4, 10.0),
-    "focal_tolerance": (0.0, 1.0), "principal_prior_sigma": (0.0, 1.0),
+    "focal_tolerance": (0.0, 1.0), "k1_tolerance": (0.0, 1.0),
+    "principal_prior_sigma": (0.0, 1.0),
     "principal_tolerance": (0.0, 1.0)}
 MIN_IMAGE_SIDE_BOUNDS = (16, 100_000)
 MATCH_SCALES = ("image", "map")

@@ -328,8 +328,8 @@ def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str,
     estimate = None if mode == "exact" else camera_estimate(mt)
     check = CameraCheck()
     if estimate is None and ref is not None:
-        bias = m.calibration.focal_bias if m.calibration is not None else 0.0
-        check = exact_check(m, mt, ref, cfg, bias)
+        own = m.calibration.own_camera() if m.calibration is not None else None
+        check = exact_check(m, mt, ref, cfg, own)
     q = replace(pose_quality(pose, mt.points2d, mt.points3d, mt.probability, mt.camera, thr),
                 **evidence(ref, check))
     conf, model, gate, (sig_p, sig_r) = judge(m, q, est, n_match,
@@ -355,9 +355,12 @@ def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str,
 
 def evidence(ref: Refinement | None, check: CameraCheck) -> dict[str, Any]:
     """The PoseQuality fields beyond the learned matches: the guided refinement's inliers
-    (0 without one) and the focal offset of ``check`` with its standard error."""
+    (0 without one) and the focal offset and k1 of ``check`` with their standard errors."""
     return {"guided_inliers": ref.num_inliers if ref is not None else 0,
-            "focal_offset": check.focal_offset, "focal_sigma": check.focal_sigma}
+            "focal_offset": check.focal_offset, "focal_sigma": check.focal_sigma,
+            "k1": check.k1, "k1_sigma": check.k1_sigma,
+            "guided_focal_offset": check.guided_focal_offset,
+            "guided_focal_sigma": check.guided_focal_sigma}
 
 
 def judge(m: Map, q: PoseQuality, est: PoseEstimate, num_matches: int,

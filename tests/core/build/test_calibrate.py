@@ -171,8 +171,11 @@ def test_unusable_options_are_refused(bad: dict[str, object]):
 
 
 def test_focal_bias_is_the_own_cameras_good_poses_median() -> None:
-    from core.build.calibrate import MIN_BIAS_SAMPLES, focal_bias
+    from core.build.calibrate import MIN_BIAS_SAMPLES, own_offset
     from core.pose.confidence import MAX_FOCAL_BIAS, PoseQuality
+
+    def focal_bias(kinds, results, errors):  # type: ignore[no-untyped-def]
+        return own_offset(kinds, results, errors, "focal_offset", MAX_FOCAL_BIAS)
 
     def q(off: float) -> PoseQuality:
         return PoseQuality(50, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, focal_offset=off)
@@ -192,3 +195,23 @@ def test_focal_bias_is_the_own_cameras_good_poses_median() -> None:
     assert focal_bias(kinds[:few], results[:few], good[:few]) == 0.0
     far = [(True, q(-0.3), None, 0)] * len(offs)
     assert focal_bias(kinds, far, good) == -MAX_FOCAL_BIAS
+    # the same for the radial k1 the map's own images fit
+    k1s = [PoseQuality(50, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, k1=k) for k in
+           (-0.04, -0.05, -0.03, -0.04, -0.045)]
+    assert own_offset(kinds[:5], [(True, k, None, 0) for k in k1s], good[:5], "k1", 0.3) == \
+        pytest.approx(-0.04)
+
+
+def test_own_camera_warnings_count_what_the_map_would_warn_of() -> None:
+    from core.build.calibrate import own_camera_warnings
+    from core.pose.confidence import OwnCamera, PoseQuality
+
+    lcfg = {"focal_tolerance": 0.04, "k1_tolerance": 0.15}
+    q = PoseQuality(50, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, focal_offset=-0.05,
+                    focal_sigma=0.005, k1=-0.2, k1_sigma=0.01, guided_focal_offset=-0.045,
+                    guided_focal_sigma=0.005)
+    assert own_camera_warnings(q, lcfg, OwnCamera()) == 2  # focal and k1
+    # a map whose own images fit all of it: nothing to warn of
+    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, -0.045, -0.2)) == 0
+    # the guided fit alone disagreeing still warns, once
+    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, 0.0, -0.2)) == 1

@@ -104,6 +104,17 @@ def test_the_focal_check_is_judged_against_the_maps_own_offset() -> None:
     assert focal_warning(math.nan, 0.01, 0.04) is None  # not measured
 
 
+def test_the_k1_check_is_judged_against_the_maps_own_k1() -> None:
+    from core.query.camera import k1_warning
+
+    assert k1_warning(-0.25, 0.02, 0.15) is not None
+    assert k1_warning(-0.25, 0.02, 0.15, bias=-0.12) is None  # the map's own lens
+    assert k1_warning(-0.12, 0.02, 0.15) is None  # within the tolerance
+    assert k1_warning(-0.25, 0.07, 0.15) is None  # within 4 sigma
+    assert k1_warning(-0.25, 0.02, 0.0) is None  # off
+    assert k1_warning(math.nan, 0.02, 0.15) is None
+
+
 def test_as_captured_exact_queries_pass_the_focal_check(small: tuple[Path, Path]) -> None:
     scene, map_dir = small
     m = load_map(map_dir)
