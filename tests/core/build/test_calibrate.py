@@ -174,7 +174,7 @@ def test_focal_bias_is_the_own_cameras_good_poses_median() -> None:
     from core.build.calibrate import MIN_BIAS_SAMPLES, own_offset
     from core.pose.confidence import MAX_FOCAL_BIAS, PoseQuality
 
-    def focal_bias(kinds, results, errors):  # type: ignore[no-untyped-def]
+    def focal_bias(kinds, results, errors):
         return own_offset(kinds, results, errors, "focal_offset", MAX_FOCAL_BIAS)
 
     def q(off: float) -> PoseQuality:
