@@ -19,6 +19,7 @@ from typing import Any
 
 import anyio.to_thread
 from fastapi import FastAPI
+from starlette.middleware.cors import CORSMiddleware
 from starlette.types import Scope
 
 from app import openapi_doc
@@ -33,7 +34,7 @@ from app.middleware import BodySizeLimitMiddleware, MetricsMiddleware
 from app.poller import poll_maps
 from app.registry import MapRegistry
 from app.routes import health, jobs, localize, maps
-from app.settings import MiB, Settings
+from app.settings import MiB, Settings, cors_origins
 from app.state import AppState
 from core import __version__
 
@@ -131,5 +132,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        retry_after_s=settings.retry_after_s, refuse=refuse_when_full)
     app.add_middleware(BodySizeLimitMiddleware, limits={"/maps": settings.max_upload_bytes + MiB})
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # sees every request
-    app.add_middleware(RequestIdMiddleware)  # outermost: the id is on every line and response
+    app.add_middleware(RequestIdMiddleware)  # the id is on every line and response
+    origins = cors_origins(settings)
+    if origins:  # outermost: a preflight is answered before any body is read
+        app.add_middleware(
+            CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Content-Type", "X-API-Key", "X-Request-ID"],
+            expose_headers=["X-Request-ID", "Retry-After"], max_age=600)
     return app

@@ -60,6 +60,12 @@ class Settings(BaseSettings):
     max_unpacked_bytes: int = Field(
         default=8192 * MiB, gt=0, description="largest total size of an archive's files")
     max_archive_files: int = Field(default=100_000, gt=0, description="most archive entries")
+    cors_origins: str = Field(
+        default="",
+        description="origins (comma-separated, e.g. 'https://app.example,https://ar.example'; "
+                    "'*' = any) whose browser pages may call the API: CORS preflights from "
+                    "them are answered and their responses carry Access-Control-Allow-Origin; "
+                    "empty = off (no cross-origin browser calls)")
     log_level: str = Field(default="info", description="level of the 'app' loggers")
     log_format: Literal["json", "text"] = Field(
         default="json", description="'json': one JSON object per log line, with the request "
@@ -171,3 +177,8 @@ class Settings(BaseSettings):
         if v not in ("CRITICAL", "ERROR", "WARNING", "INFO", "DEBUG"):
             raise ValueError("log_level must be one of debug, info, warning, error, critical")
         return v
+
+
+def cors_origins(settings: Settings) -> list[str]:
+    """The allowed CORS origins of ``settings.cors_origins``, in order, without blanks."""
+    return [o.strip().rstrip("/") for o in settings.cors_origins.split(",") if o.strip()]
