@@ -179,13 +179,24 @@ def scanloc_error_response(exc: ScanlocError) -> JSONResponse:
                           _jsonable(exc.details), headers)  # type: ignore[arg-type]
 
 
+# what a field whose value does not match its pattern must look like, in words (pydantic's
+# message quotes the regular expression)
+PATTERN_WORDS = {
+    "dist": "must be 4 or 5 numbers separated by commas or spaces: OpenCV's k1, k2, p1, p2 "
+            "and optionally k3, e.g. '-0.12,0.03,0,0'",
+}
+
+
 def validation_error_response(exc: RequestValidationError) -> JSONResponse:
     errors: list[dict[str, Any]] = []
     for e in exc.errors():
         loc = [str(p) for p in e.get("loc", ())]
         # ("body", "fx") -> "fx": the field a client sent; never echo the input itself
         field = ".".join(p for p in loc if p not in ("body", "query", "path", "header", "form"))
-        errors.append({"field": field, "loc": loc, "message": str(e.get("msg", "")),
+        msg = str(e.get("msg", ""))
+        if e.get("type") == "string_pattern_mismatch" and field in PATTERN_WORDS:
+            msg = PATTERN_WORDS[field]
+        errors.append({"field": field, "loc": loc, "message": msg,
                        "type": str(e.get("type", ""))})
     first = errors[0] if errors else {"field": "", "message": "invalid request"}
     message = f"{first['field']}: {first['message']}" if first["field"] else str(first["message"])
@@ -200,8 +211,9 @@ def allowed_methods(request: Request) -> list[str]:
     """Every method some route of the app serves at the request's path. Starlette's 405
     names only the first route whose path matches (``OPTIONS /maps`` said ``Allow: POST``
     while GET /maps exists too; issue 12). Each method is tried on the app's routes (the
-    routers FastAPI nests are matched as they are when serving). OPTIONS is not served (no
-    CORS): it gets this 405 too."""
+    routers FastAPI nests are matched as they are when serving). OPTIONS is not served: it
+    gets this 405 too, unless it is a CORS preflight from an origin of SCANLOC_CORS_ORIGINS
+    (answered before it gets here)."""
     allowed = []
     for method in _METHODS:
         scope = dict(request.scope) | {"method": method}

@@ -62,7 +62,7 @@ class AdmittedRoute(APIRoute):
 router = APIRouter(tags=["localize"], route_class=AdmittedRoute)
 # the form fields of POST /localize that take one value (map_id may repeat: several maps)
 FORM_FIELDS = ("fx", "fy", "cx", "cy", "dist", "intrinsics", "width", "height",
-               "min_confidence", "prior")
+               "min_confidence", "prior", "render")
 
 Focal = Annotated[float | None, Form(
     gt=0, allow_inf_nan=False, json_schema_extra=not_null,
@@ -153,6 +153,9 @@ RenderQuery = Annotated[bool, Query(
                 "visualize`) and return it as a base64 PNG in render_png. For looking, not "
                 "for the hot path: it adds ~0.3-0.5 s. 409 (code no_preview) for a map built "
                 "without a preview cloud")]
+RenderForm = Annotated[bool | None, Form(
+    alias="render", json_schema_extra=not_null,
+    description="the render query parameter as a form field (either asks for the picture)")]
 MapIdForm = Annotated[list[str] | None, Form(
     description="map to localize in (the default map if omitted or empty); "
                 "[a-z0-9][a-z0-9_-]{0,63}. Several maps (repeat the field, at most 8): the "
@@ -238,6 +241,7 @@ async def localize(
     width: Size = None, height: Size = None,
     min_confidence: MinConfidence = None, prior: PriorForm = None,
     render: RenderQuery = False,
+    render_field: RenderForm = None,
 ) -> LocalizeResponse:
     """Localize one photo with pinhole intrinsics (pixel centres at integer coordinates,
     OpenCV) and optionally OpenCV distortion coefficients ``dist``. Without fx, fy the
@@ -271,6 +275,7 @@ async def localize(
     overrides = None if min_confidence is None else {
         "localize": {"min_confidence": min_confidence}}
     maps = resolve_maps(state, map_id)
+    render = render or bool(render_field)
     if render:
         _check_previews(maps)
     t_submit = time.perf_counter()

@@ -36,6 +36,11 @@ async def test_render_returns_the_picture_of_the_answer(models: Path, demo: Demo
     cloud_panel = pic[:q.height, q.width:2 * q.width]
     assert np.count_nonzero(cloud_panel.max(axis=2) > 0) > 0.5 * q.width * q.height
     assert body["timings_ms"]["render"] > 0
+    # a form field asks for it as the query parameter does
+    async with serve(models) as (_, c):
+        r = await c.post("/localize", files=image_file(q.data), data=q.form(render="true"))
+    assert r.status_code == 200, r.text
+    assert base64.b64decode(r.json()["render_png"], validate=True)[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.anyio
