@@ -405,9 +405,8 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
     kinds = [kind for (kind, _, _, _), _ in todo]
     errors = [pose_errors(truth, pose) if truth is not None else (math.inf, math.inf)
               for ((_, _, _, truth), _), (_, _, pose, _) in zip(todo, results, strict=True)]
-    own = OwnCamera(*(own_offset(kinds, results, errors, name, bound) for name, bound in (
-        ("focal_offset", MAX_FOCAL_BIAS), ("guided_focal_offset", MAX_FOCAL_BIAS),
-        ("k1", MAX_K1_BIAS))))
+    own = OwnCamera(own_offset(kinds, results, errors, "focal_offset", MAX_FOCAL_BIAS),
+                    own_offset(kinds, results, errors, "k1", MAX_K1_BIAS))
     qualities: list[PoseQuality | None] = []
     for success, q, _, others in results:
         # a refused pose counts as none (the calibration learns what the gate lets through),
@@ -434,17 +433,15 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                 "rotation_sigma_deg": _num(q.rotation_sigma_deg) if q is not None else None}
                for kind, gd, (pe, re_), q in zip(kinds, good, errors, qualities, strict=True)]
     return replace(cal, stats=cal.stats | {"records": records}, focal_bias=own.focal_offset,
-                   guided_focal_bias=own.guided_focal_offset, k1_bias=own.k1)
+                   k1_bias=own.k1)
 
 
 def own_camera_warnings(q: PoseQuality, lcfg: Mapping[str, Any], own: OwnCamera) -> int:
     """How many of the warnings core.query.camera.exact_check gives from ``q``'s focal and
     k1 fits (``localize`` config ``lcfg``) when judged against ``own``: one for the focal
-    length (either fit), one for k1."""
-    tol = float(lcfg["focal_tolerance"])
-    focal = (focal_warning(q.focal_offset, q.focal_sigma, tol, own.focal_offset) is not None
-             or focal_warning(q.guided_focal_offset, q.guided_focal_sigma, tol,
-                              own.guided_focal_offset) is not None)
+    length, one for k1."""
+    focal = focal_warning(q.focal_offset, q.focal_sigma, float(lcfg["focal_tolerance"]),
+                          own.focal_offset) is not None
     radial = k1_warning(q.k1, q.k1_sigma, float(lcfg["k1_tolerance"]), own.k1) is not None
     return int(focal) + int(radial)
 

@@ -87,8 +87,7 @@ class PoseQuality:
     focal_sigma: float = math.nan
     k1: float = math.nan  # ... and the radial distortion they fit, with its standard error
     k1_sigma: float = math.nan
-    guided_focal_offset: float = math.nan  # the focal offset the guided matches fit
-    guided_focal_sigma: float = math.nan
+
 
     def features(self) -> dict[str, float]:
         """The model's inputs, by name (``FEATURES``); all finite."""
@@ -187,12 +186,11 @@ def _floats(d: Mapping[str, Any], key: str, n: int | None = None) -> np.ndarray:
 @dataclass(frozen=True)
 class OwnCamera:
     """The intrinsics offsets a map's own held-out images fit (core.build.calibrate): the focal
-    offset on the learned and on the guided matches (fitted / sent - 1) and the radial k1.
+    offset (fitted / sent - 1) and the radial k1.
     An exact request's checks (core.query.camera.exact_check) are judged against them, so that
     the map's own camera is not refused for what its images and scan disagree by."""
 
     focal_offset: float = 0.0
-    guided_focal_offset: float = 0.0
     k1: float = 0.0
 
 
@@ -217,11 +215,10 @@ class Calibration:
     # an exact request's checks are judged against them (0 for maps calibrated before them)
     focal_bias: float = 0.0
     k1_bias: float = 0.0
-    guided_focal_bias: float = 0.0
 
     def own_camera(self) -> OwnCamera:
         """What the map's own images fit, for the intrinsics checks of exact requests."""
-        return OwnCamera(self.focal_bias, self.guided_focal_bias, self.k1_bias)
+        return OwnCamera(self.focal_bias, self.k1_bias)
 
     def probability(self, q: PoseQuality) -> float:
         """Calibrated confidence in [0, 1] of one pose."""
@@ -259,8 +256,7 @@ class Calibration:
                 "rotation_sigma_scale": self.rotation_sigma_scale,
                 "position_sigma_floor_m": self.position_sigma_floor_m,
                 "rotation_sigma_floor_deg": self.rotation_sigma_floor_deg,
-                "focal_bias": self.focal_bias, "k1_bias": self.k1_bias,
-                "guided_focal_bias": self.guided_focal_bias, "stats": self.stats}
+                "focal_bias": self.focal_bias, "k1_bias": self.k1_bias, "stats": self.stats}
 
     @classmethod
     def from_dict(cls, d: object) -> Calibration:
@@ -282,15 +278,15 @@ class Calibration:
                   for key in ("position_sigma_floor_m", "rotation_sigma_floor_deg")]
         if min(floors) < 0:
             raise MapFormatError("map calibration: sigma floors must be >= 0")
-        bias, k1_bias, gbias = (_floats(d, key, 1)[0] if key in d else 0.0 for key in (
-            "focal_bias", "k1_bias", "guided_focal_bias"))
-        if max(abs(bias), abs(gbias)) > MAX_FOCAL_BIAS or abs(k1_bias) > MAX_K1_BIAS:
+        bias, k1_bias = (_floats(d, key, 1)[0] if key in d else 0.0
+                         for key in ("focal_bias", "k1_bias"))
+        if abs(bias) > MAX_FOCAL_BIAS or abs(k1_bias) > MAX_K1_BIAS:
             raise MapFormatError(f"map calibration: focal_bias must be within "
                                  f"+-{MAX_FOCAL_BIAS:g}, k1_bias within +-{MAX_K1_BIAS:g}")
         return cls(tuple(names), _floats(d, "mean", k), scale, _floats(d, "coef", k),
                    float(num[0][0]), float(num[1][0]), float(sig[0][0]), float(sig[1][0]),
                    dict(d.get("stats") or {}), float(floors[0]), float(floors[1]), float(bias),
-                   float(k1_bias), float(gbias))
+                   float(k1_bias))
 
 
 def _fit_logistic(X: np.ndarray, y: np.ndarray, names: list[str], c: float

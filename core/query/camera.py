@@ -200,8 +200,6 @@ class CameraCheck:
     focal_sigma: float = math.nan
     k1: float = math.nan  # the radial distortion the matches fit, and its standard error
     k1_sigma: float = math.nan
-    guided_focal_offset: float = math.nan  # the focal offset the guided matches fit
-    guided_focal_sigma: float = math.nan
 
 
 def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, Any],
@@ -210,11 +208,11 @@ def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, A
     point fitted to the guided matches around its pose (the sent intrinsics as the start, no
     prior on the focal). Beyond half the focal tolerance the guided matching is repeated under
     the fitted camera (with map ``m``) and refitted: matches made under the sent focal length
-    favour it. The learned matches are fitted too (with at least MIN_LEARNED inliers; with
-    k1, which is checked: ``k1_warning``): made by the descriptors alone, they do not favour
-    the sent focal. A focal warning when either fit disagrees, each judged against what the
-    map's own images fit (``own``). No warnings (and NaN offsets) when the checks are off or
-    there are too few guided matches."""
+    favour it. The focal length is then judged on the learned matches' fit (with at least
+    MIN_LEARNED inliers; with k1, which is checked too: ``k1_warning``): made by the
+    descriptors alone, they do not favour the sent focal (docs/decisions/0024). Both against
+    what the map's own images fit (``own``). No warnings (and NaN offsets) when the checks
+    are off or there are too few guided matches."""
     lcfg = cfg["localize"]
     kidx, X = ref.keypoint_index, ref.points3d
     off = all(float(lcfg[k]) <= 0 for k in ("focal_tolerance", "k1_tolerance",
@@ -245,18 +243,16 @@ def exact_check(m: Map | None, mt: Matches, ref: Refinement, cfg: Mapping[str, A
                          rounds=3)
     own = own or OwnCamera()
     nan = math.nan
-    enough = learned.num_inliers >= MIN_LEARNED
-    rel = (learned.camera.fx / mt.camera.fx - 1.0, learned.focal_sigma_px / mt.camera.fx,
-           learned.k1, learned.k1_sigma) if enough else (nan, nan, nan, nan)
-    guided = (fit.camera.fx / mt.camera.fx - 1.0, fit.focal_sigma_px / mt.camera.fx)
-    tol = float(lcfg["focal_tolerance"])
-    out = [w for w in (focal_warning(rel[0], rel[1], tol, own.focal_offset),
+    if learned.num_inliers < MIN_LEARNED:  # too few to judge on: the guided fit's focal
+        rel = (fit.camera.fx / mt.camera.fx - 1.0, fit.focal_sigma_px / mt.camera.fx, nan, nan)
+    else:
+        rel = (learned.camera.fx / mt.camera.fx - 1.0, learned.focal_sigma_px / mt.camera.fx,
+               learned.k1, learned.k1_sigma)
+    out = [w for w in (focal_warning(rel[0], rel[1], float(lcfg["focal_tolerance"]),
+                                     own.focal_offset),
                        k1_warning(rel[2], rel[3], float(lcfg["k1_tolerance"]), own.k1)) if w]
-    if not out or "focal" not in out[0]:
-        w = focal_warning(*guided, tol, own.guided_focal_offset)
-        out = ([w] if w else []) + out
     return CameraCheck(tuple(out) + principal_check(mt, kp[kidx], X, fit, cfg, mt.camera, m),
-                       rel[0], rel[1], rel[2], rel[3], *guided)
+                       *rel)
 
 
 def principal_check(mt: Matches, uv: np.ndarray, X: np.ndarray, fit: CameraFit,

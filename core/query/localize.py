@@ -358,9 +358,7 @@ def evidence(ref: Refinement | None, check: CameraCheck) -> dict[str, Any]:
     (0 without one) and the focal offset and k1 of ``check`` with their standard errors."""
     return {"guided_inliers": ref.num_inliers if ref is not None else 0,
             "focal_offset": check.focal_offset, "focal_sigma": check.focal_sigma,
-            "k1": check.k1, "k1_sigma": check.k1_sigma,
-            "guided_focal_offset": check.guided_focal_offset,
-            "guided_focal_sigma": check.guided_focal_sigma}
+            "k1": check.k1, "k1_sigma": check.k1_sigma}
 
 
 def judge(m: Map, q: PoseQuality, est: PoseEstimate, num_matches: int,

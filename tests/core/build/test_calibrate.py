@@ -208,10 +208,8 @@ def test_own_camera_warnings_count_what_the_map_would_warn_of() -> None:
 
     lcfg = {"focal_tolerance": 0.04, "k1_tolerance": 0.15}
     q = PoseQuality(50, 100, 2.0, 8.0, 0.3, 0.7, 0.01, 0.1, 3.0, focal_offset=-0.05,
-                    focal_sigma=0.005, k1=-0.2, k1_sigma=0.01, guided_focal_offset=-0.045,
-                    guided_focal_sigma=0.005)
+                    focal_sigma=0.005, k1=-0.2, k1_sigma=0.01)
     assert own_camera_warnings(q, lcfg, OwnCamera()) == 2  # focal and k1
     # a map whose own images fit all of it: nothing to warn of
-    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, -0.045, -0.2)) == 0
-    # the guided fit alone disagreeing still warns, once
-    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, 0.0, -0.2)) == 1
+    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, -0.2)) == 0
+    assert own_camera_warnings(q, lcfg, OwnCamera(-0.05, 0.0)) == 1  # the k1 only

@@ -209,15 +209,14 @@ def test_calibration_round_trips_and_rejects_malformed():
                 {**cal.to_dict(), "success_threshold": 2.0},
                 {**cal.to_dict(), "position_sigma_floor_m": -0.01},
                 {**cal.to_dict(), "focal_bias": 0.3}, {**cal.to_dict(), "focal_bias": "x"},
-                {**cal.to_dict(), "k1_bias": 0.5}, {**cal.to_dict(), "guided_focal_bias": -0.2},
+                {**cal.to_dict(), "k1_bias": 0.5},
                 [1, 2]):
         with pytest.raises(MapFormatError):
             Calibration.from_dict(bad)
     # the map's own focal offset: stored, and 0 for maps calibrated before it
-    biased = Calibration.from_dict({**cal.to_dict(), "focal_bias": -0.05, "k1_bias": -0.04,
-                                    "guided_focal_bias": -0.03})
+    biased = Calibration.from_dict({**cal.to_dict(), "focal_bias": -0.05, "k1_bias": -0.04})
     assert biased.own_camera() == Calibration.from_dict(biased.to_dict()).own_camera()
-    assert (biased.focal_bias, biased.guided_focal_bias, biased.k1_bias) == (-0.05, -0.03, -0.04)
+    assert (biased.focal_bias, biased.k1_bias) == (-0.05, -0.04)
     assert Calibration.from_dict({k: v for k, v in cal.to_dict().items()
                                   if k != "focal_bias"}).focal_bias == 0.0
 
