@@ -180,6 +180,13 @@ def map_case(context: Any, case: Any) -> Any:
                     body.pop(b, None)
                 else:
                     body[a] = body[b] = v
+        # a focal length 0.05 to 50 times the longer side, fx / fy within a factor 2 (the
+        # service's plausibility rule, core.query.intrinsics.check_focal: 422 otherwise)
+        side = max(w, h)
+        if isinstance(body.get("fx"), int | float) and isinstance(body.get("fy"), int | float):
+            fx = min(max(float(body["fx"]), 0.05 * side), 50.0 * side)
+            body["fx"] = fx
+            body["fy"] = min(max(float(body["fy"]), fx / 2.0, 0.05 * side), 2.0 * fx, 50.0 * side)
         # after the pairing, which may copy cx to cy
         for name, extent in (("cx", w), ("cy", h)):
             if isinstance(body.get(name), int | float):

@@ -174,6 +174,19 @@ def _json_type(v: object) -> str:
     return "a string" if isinstance(v, str) else "an array"
 
 
+def integral(value: Any) -> Any:
+    """``value`` (parsed JSON) with every float of integral value as an int: JSON Schema's
+    ``integer`` includes 32.0, and the options' checks take ints (a schema-valid
+    ``"min_image_side": 32.0`` was a 400)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, dict):
+        return {k: integral(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [integral(v) for v in value]
+    return value
+
+
 def _check_sections(config: Mapping[str, Any], defaults: Mapping[str, Any],
                     where: str = "config") -> None:
     """400 for a non-object where the defaults hold a section of options (merge_config would
@@ -196,7 +209,9 @@ async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | Non
         raise _validation_error(e) from e
     map_id = checked_map_id(req.map_id)
     if req.config is not None:
-        _check_sections(req.config, STAGE_DEFAULTS)
+        config: dict[str, Any] = integral(req.config)
+        req = req.model_copy(update={"config": config})
+        _check_sections(config, STAGE_DEFAULTS)
     build_config(req.preset, req.config)  # unknown preset keys -> 400 now, not a failed job
     if (upload is None) == (req.scene_path is None):
         raise InvalidInputError("give exactly one of an `archive` upload or `scene_path`",
