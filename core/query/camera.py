@@ -165,20 +165,13 @@ def k1_warning(k1: float, sigma: float, tolerance: float, bias: float = 0.0) -> 
             "pose is not trusted (send the lens's distortion, or intrinsics=approximate)")
 
 
-def camera_warnings(fitted: Camera, focal_sigma: float, principal_sigma: float, sent: Camera,
-                    cfg: Mapping[str, Any], focal: bool, focal_bias: float = 0.0
-                    ) -> tuple[str, ...]:
+def camera_warnings(fitted: Camera, principal_sigma: float, sent: Camera,
+                    cfg: Mapping[str, Any]) -> tuple[str, ...]:
     """What a camera fitted to the matches says against the ``sent`` one (both in the same
-    pixels): with ``focal``, ``focal_warning`` (``localize.focal_tolerance``, ``focal_bias``);
-    a principal point more than ``localize.principal_tolerance`` (of the longer side) and 4
-    sigma away."""
+    pixels): a principal point more than ``localize.principal_tolerance`` (of the longer
+    side) and 4 sigma away (the focal length and k1: ``focal_warning``, ``k1_warning``)."""
     lcfg = cfg["localize"]
     out = []
-    if focal:
-        w = focal_warning(fitted.fx / sent.fx - 1.0, focal_sigma / sent.fx,
-                          float(lcfg["focal_tolerance"]), focal_bias)
-        if w is not None:
-            out.append(w)
     ptol = float(lcfg["principal_tolerance"]) * max(sent.width, sent.height)
     moved = math.hypot(fitted.cx - sent.cx, fitted.cy - sent.cy)
     if ptol > 0 and moved > ptol and moved > 4 * principal_sigma:
@@ -285,8 +278,7 @@ def principal_check(mt: Matches, uv: np.ndarray, X: np.ndarray, fit: CameraFit,
                               principal_prior_px=tol * side, rounds=2)
     if pfit.num_inliers < MIN_GUIDED:
         return ()
-    return camera_warnings(pfit.camera, math.inf, pfit.principal_sigma_px, sent, cfg,
-                           focal=False)
+    return camera_warnings(pfit.camera, pfit.principal_sigma_px, sent, cfg)
 
 
 def estimate_check(mt: Matches, ref: Refinement | None, cfg: Mapping[str, Any], sent: Camera,

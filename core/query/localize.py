@@ -339,8 +339,8 @@ def _localize(m: Map, image: np.ndarray, camera: Camera, overrides: Mapping[str,
         rel = estimate.focal_sigma_px / estimate.camera.fx
         if math.isfinite(rel) and sig_p is not None and math.isfinite(q.median_depth_m):
             sig_p = math.hypot(sig_p, q.median_depth_m * rel)
-        warnings = camera_warnings(mt.camera, mt.focal_sigma_px, mt.principal_sigma_px, sent,
-                                   cfg, focal=False) or estimate_check(mt, ref, cfg, sent, m)
+        warnings = (camera_warnings(mt.camera, mt.principal_sigma_px, sent, cfg)
+                    or estimate_check(mt, ref, cfg, sent, m))
     lap("confidence")
     # a refused pose is returned too, with success false and why (the client may take it
     # at its own risk, e.g. with a lower min_confidence of its own)

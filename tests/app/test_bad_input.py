@@ -321,15 +321,3 @@ async def test_a_field_sent_twice_is_a_422(models: Path, demo: Demo, twice: str)
     err = assert_error(r, 422)
     assert err["details"]["field"] == twice
 
-
-@pytest.mark.parametrize("dist", ["1,2", "a,b,c,d", "1,2,3,4,5,6"])
-async def test_bad_distortion_is_explained_in_words(models: Path, demo: Demo, dist: str) -> None:
-    """Issue 30 item 5: `dist=1,2` answered pydantic's message with the raw pattern."""
-    q = demo.queries[0]
-    async with serve(models) as (_, c):
-        r = await c.post("/localize", files=image_file(q.data), data=q.form(dist=dist))
-    err = assert_error(r, 422, "validation_error")
-    assert err["details"]["fields"] == ["dist"]
-    assert "4 or 5 numbers" in err["message"]
-    assert "^" not in err["message"]
-    assert "\\s" not in err["message"]

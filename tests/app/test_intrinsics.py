@@ -124,7 +124,8 @@ async def test_request_intrinsics_and_distortion_are_echoed(models: Path, demo: 
         assert r.json()["intrinsics"]["dist"] is None
 
 
-@pytest.mark.parametrize("bad", ["1,2,3", "1,2,3,4,5,6", "a,b,c,d", "0,0,nan,0", "1,,2"])
+@pytest.mark.parametrize("bad", ["1,2", "1,2,3", "1,2,3,4,5,6", "a,b,c,d", "0,0,nan,0",
+                                 "1,,2"])
 async def test_bad_distortion_is_422_naming_dist(models: Path, demo: Demo, bad: str) -> None:
     q = demo.queries[0]
     async with serve(models) as (_, c):
@@ -132,6 +133,10 @@ async def test_bad_distortion_is_422_naming_dist(models: Path, demo: Demo, bad: 
     # the schema's pattern refuses these (4 or 5 numbers); the parser checks the same
     err = assert_error(r, 422, "validation_error")
     assert err["details"]["fields"] == ["dist"]
+    # in words, not pydantic's message quoting the pattern (issue 30 item 5)
+    assert "4 or 5 numbers" in err["message"]
+    assert "^" not in err["message"]
+    assert "\\s" not in err["message"]
 
 
 def test_the_dist_pattern_and_the_parser_agree() -> None:
