@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from app.buildproc import BuildLimits, run_build
+from app.buildproc import BuildLimits, Unpack, run_build
 from app.errors import ConflictError, JobNotFoundError
 from app.registry import MapRegistry
 from core.errors import ScanlocError
@@ -73,7 +73,8 @@ class BuildRequest:
     overrides: Mapping[str, Any] | None
     scene_dir: Path
     source: JobSource
-    cleanup_dir: Path | None = None  # removed when the job ends (an extracted upload)
+    cleanup_dir: Path | None = None  # removed when the job ends (an uploaded archive)
+    unpack: Unpack | None = None  # an uploaded archive, unpacked in the build's process
 
 
 class JobStore:
@@ -168,10 +169,16 @@ def machine_memory_bytes() -> int:
         return 0
 
 
-def build_limits(memory_gb: float, cpu_s: float, timeout_s: float) -> BuildLimits:
-    """The job limits of the settings (memory 0 = three quarters of the machine's)."""
+def build_limits(memory_gb: float, cpu_s: float, timeout_s: float, disk_gb: float = 0.0,
+                 models_dir: Path | None = None) -> BuildLimits:
+    """The job limits of the settings (memory 0 = three quarters of the machine's; disk 0 =
+    half the free space of ``models_dir``'s volume now)."""
     memory = int(memory_gb * 2**30) if memory_gb else machine_memory_bytes() * 3 // 4
-    return BuildLimits(memory_bytes=memory, cpu_s=cpu_s, wall_s=timeout_s)
+    disk = int(disk_gb * 2**30)
+    if not disk and models_dir is not None:
+        with contextlib.suppress(OSError):
+            disk = shutil.disk_usage(models_dir).free // 2
+    return BuildLimits(memory_bytes=memory, cpu_s=cpu_s, wall_s=timeout_s, disk_bytes=disk)
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
@@ -191,14 +198,21 @@ def job_error(message: str) -> str:
 
 def remove_leftovers(models_dir: Path) -> list[str]:
     """Delete what builds of a previous process left in models_dir: work dirs
-    (``.<id>.work``) and staging dirs of interrupted writes (``.<id>.staging-*``). Called at
-    start by the one process that builds (never by a replica: the builder may be writing),
-    before its job workers start. Returns the names removed."""
+    (``.<id>.work``), staging dirs of interrupted writes (``.<id>.staging-*``) and uploads of
+    jobs that did not end (``.uploads/*``). Called at start by the one process that builds
+    (never by a replica: the builder may be writing), before its job workers start. Returns
+    the names removed."""
     removed = []
     for d in sorted(Path(models_dir).glob(".*")):
         if d.is_dir() and (d.name.endswith(".work") or ".staging-" in d.name):
             shutil.rmtree(d, ignore_errors=True)
             removed.append(d.name)
+    for d in sorted((Path(models_dir) / ".uploads").glob("*")):
+        if d.is_dir():
+            shutil.rmtree(d, ignore_errors=True)
+        else:
+            d.unlink(missing_ok=True)
+        removed.append(f".uploads/{d.name}")
     return removed
 
 
@@ -278,8 +292,9 @@ class JobManager:
         out = self.registry.models_dir / req.map_id
         work = self.registry.models_dir / f".{req.map_id}.work"
         try:
+            extra = {"unpack": req.unpack} if req.unpack is not None else {}
             self.build(req.scene_dir, out, preset=req.preset, overrides=req.overrides,
-                       work_dir=work, progress=progress)
+                       work_dir=work, progress=progress, **extra)
             m = self.registry.load(req.map_id)
             shutil.rmtree(work, ignore_errors=True)
         except Exception as e:  # a failed build is a failed job, never a crash

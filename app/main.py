@@ -66,7 +66,8 @@ def build_state(settings: Settings, metrics: Metrics) -> AppState:
                              build_jobs=settings.build_jobs,
                              scheduler=settings.dask_scheduler,
                              limits=build_limits(settings.job_memory_gb, settings.job_cpu_s,
-                                                 settings.job_timeout_s))
+                                                 settings.job_timeout_s, settings.job_disk_gb,
+                                                 settings.models_dir))
     limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue,
                                  settings.retry_after_s)
     return AppState(settings, registry, job_manager, limiter, metrics, localize_image)

@@ -56,6 +56,11 @@ class Settings(BaseSettings):
                              description="CPU seconds of a map build's process; 0 = no limit")
     job_timeout_s: float = Field(default=6 * 3600.0, ge=0,
                                  description="wall seconds of a map build; 0 = no limit")
+    job_disk_gb: float = Field(
+        default=0.0, ge=0,
+        description="GiB of files a map build may write (the unpacked upload, its work dir, "
+                    "the new map; each file and all together); 0 = half the free space of "
+                    "the models dir's volume when the server starts")
     max_upload_bytes: int = Field(default=2048 * MiB, gt=0, description="largest scene archive")
     max_unpacked_bytes: int = Field(
         default=8192 * MiB, gt=0, description="largest total size of an archive's files")

@@ -16,8 +16,8 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 from starlette.datastructures import UploadFile
 
-from app.archive import Limits, extract_archive, scene_root_of
 from app.auth import OPTIONAL_ADMIN, is_admin, require_admin
+from app.buildproc import Unpack
 from app.errors import (
     ConflictError,
     ForbiddenError,
@@ -40,6 +40,8 @@ from app.settings import Settings
 from app.state import AppState, get_state, iso
 from core.build.presets import STAGE_DEFAULTS, build_config
 from core.errors import InvalidInputError, SceneFormatError
+from core.io.archive import NOT_AN_ARCHIVE, archive_kind
+from core.io.archive import Limits as ArchiveLimits
 from core.map.mapio import Map
 
 router = APIRouter(tags=["admin"], dependencies=[Depends(require_admin)])
@@ -152,16 +154,23 @@ def _check_scene(scene_dir: Path) -> None:
         raise SceneFormatError("the scene has no images in the 'train' split")
 
 
-def _unpack(upload: UploadFile, dest: Path, settings: Settings) -> Path:
+def _store_upload(upload: UploadFile, dest: Path, settings: Settings) -> Unpack:
+    """The uploaded archive, sniffed (415 unless its first bytes are a tar, compressed tar or
+    zip) and copied to ``dest``/upload; the job's build process unpacks it (nothing of it is
+    parsed here)."""
+    head = upload.file.read(512)
+    upload.file.seek(0)
+    if archive_kind(head) is None:
+        raise UnsupportedMediaTypeError(NOT_AN_ARCHIVE)
+    dest.mkdir(parents=True)
     try:
-        extract_archive(upload.file, dest, Limits(settings.max_unpacked_bytes,
-                                                  settings.max_archive_files))
-        scene = scene_root_of(dest)
-        _check_scene(scene)
-        return scene
+        with open(dest / "upload", "wb") as f:
+            shutil.copyfileobj(upload.file, f, 1 << 20)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise
+    return Unpack(dest / "upload", dest / "scene",
+                  ArchiveLimits(settings.max_unpacked_bytes, settings.max_archive_files))
 
 
 def _json_type(v: object) -> str:
@@ -216,23 +225,26 @@ async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | Non
     if (upload is None) == (req.scene_path is None):
         raise InvalidInputError("give exactly one of an `archive` upload or `scene_path`",
                                 fields=["archive", "scene_path"])
-    state.jobs.ensure_idle(map_id)  # before unpacking; submit() checks again, atomically
+    state.jobs.ensure_idle(map_id)  # before storing; submit() checks again, atomically
     settings = state.settings
     cleanup: Path | None = None
+    unpack: Unpack | None = None
     source: JobSource
     if upload is not None:
         if upload.size is not None and upload.size > settings.max_upload_bytes:
             raise PayloadTooLargeError(f"archive is larger than {settings.max_upload_bytes} bytes",
                                        max_bytes=settings.max_upload_bytes)
         cleanup = settings.models_dir / ".uploads" / uuid.uuid4().hex
-        scene = await anyio.to_thread.run_sync(_unpack, upload, cleanup, settings)
+        unpack = await anyio.to_thread.run_sync(_store_upload, upload, cleanup, settings)
+        scene = unpack.dest
         source = "upload"
     else:
         assert req.scene_path is not None
         scene = _scene_under_root(settings, req.scene_path)
         await anyio.to_thread.run_sync(_check_scene, scene)
         source = "scene_path"
-    job = state.jobs.submit(BuildRequest(map_id, req.preset, req.config, scene, source, cleanup))
+    job = state.jobs.submit(BuildRequest(map_id, req.preset, req.config, scene, source, cleanup,
+                                         unpack))
     return job_info(job)
 
 

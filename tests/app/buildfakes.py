@@ -39,3 +39,24 @@ def hangs(scene_dir: str, out_dir: str, progress: Any, **kw: Any) -> None:
 def spins(scene_dir: str, out_dir: str, progress: Any, **kw: Any) -> None:
     while True:
         pass
+
+
+def writes_a_big_file(scene_dir: str, out_dir: str, progress: Any, **kw: Any) -> None:
+    Path(kw["work_dir"]).mkdir(parents=True, exist_ok=True)
+    with open(Path(kw["work_dir"]) / "big.bin", "wb") as f:
+        for _ in range(64):  # 64 MiB in one file
+            f.write(b"\0" * 2**20)
+
+
+def writes_many_files(scene_dir: str, out_dir: str, progress: Any, **kw: Any) -> None:
+    work = Path(kw["work_dir"])
+    work.mkdir(parents=True, exist_ok=True)
+    for i in range(64):  # 1 MiB each, 64 MiB in all, then wait to be stopped
+        (work / f"f{i}.bin").write_bytes(b"\0" * 2**20)
+    time.sleep(30)
+
+
+def lists_its_scene(scene_dir: str, out_dir: str, progress: Any, **kw: Any) -> None:
+    Path(out_dir).mkdir(parents=True)
+    (Path(out_dir) / "built").write_text(
+        "\n".join(sorted(p.name for p in Path(scene_dir).iterdir())))

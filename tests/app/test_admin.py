@@ -246,10 +246,6 @@ async def test_create_map_validation(models: Path, demo: Demo, tmp_path: Path) -
             ({"data": {"map_id": "x", "archive": "scene.tgz"}}, 400, "invalid_input"),
             ({"data": {"map_id": "x"}, "files": {"archive": ("s.txt", b"hello", "text/plain")}},
              415, "unsupported_media_type"),
-            ({"data": {"map_id": "x"}, "files": {"archive": ("s.tgz", tgz[:5000], "x")}}, 400,
-             "invalid_input"),
-            ({"data": {"map_id": "x"}, "files": {"archive": ("s.tgz", targz(outside), "x")}},
-             400, "invalid_scene"),
         ]
         for kw, status, code in cases:
             kw["headers"] = ADMIN | kw.get("headers", {})
@@ -258,6 +254,37 @@ async def test_create_map_validation(models: Path, demo: Demo, tmp_path: Path) -
         assert (await c.get("/metrics")).text.count('scanloc_jobs{state="queued"} 0.0') == 1
     assert not (models / "x").exists()
     assert not (models / ".uploads").exists() or not any((models / ".uploads").iterdir())
+
+
+async def test_bad_archives_are_failed_jobs_unpacked_in_the_build_process(
+        models: Path, demo: Demo, tmp_path: Path) -> None:
+    """An upload is only sniffed before the 202: a truncated archive, one without a scene and
+    one with too many members fail their job in the build's process, in words, in seconds
+    (issue 33: a 100,001-member archive took 30 s to refuse, in the server)."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "x.txt").write_text("no scene here")
+    many = io.BytesIO()
+    with tarfile.open(fileobj=many, mode="w:gz") as tf:
+        for i in range(12):
+            info = tarfile.TarInfo(f"scene/f{i}")
+            tf.addfile(info, io.BytesIO(b""))
+    cases = [(targz(demo.scene)[:5000], "not a valid (or is a truncated) tar file"),
+             (targz(outside), "archive holds no scene"),
+             (many.getvalue(), "archive has more than 10 entries")]
+    async with serve(models, max_archive_files=10) as (_, c):
+        for data, words in cases:
+            t0 = time.monotonic()
+            r = await c.post("/maps", headers=ADMIN, data={"map_id": "x"},
+                             files={"archive": ("s.tgz", data, "application/gzip")})
+            assert r.status_code == 202, r.text
+            job = await wait_job(c, r.json()["id"], timeout=60)
+            assert job["state"] == "failed"
+            assert words in job["error"], job
+            assert job["progress"]["stage"] == "unpacking the upload"
+            assert time.monotonic() - t0 < 30
+    assert not (models / "x").exists()
+    assert not any((models / ".uploads").iterdir())
 
 
 async def test_upload_size_limit(models: Path, demo: Demo) -> None:

@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from app.buildproc import BuildFailedError, BuildLimits, run_build
-from core.errors import SceneFormatError
+from core.errors import InvalidInputError, SceneFormatError
 
 FAKES = "tests.app.buildfakes"
 
@@ -81,3 +81,50 @@ def test_a_crashing_build_fails_its_job_and_the_next_job_runs(tmp_path: Path) ->
     assert store.get(b.id).error == "cameras.json images[3] lacks key 'K'"
     assert mgr.stop()
     store.close()
+
+
+def test_a_file_past_the_disk_limit_fails_the_build(tmp_path: Path) -> None:
+    with pytest.raises(BuildFailedError, match=r"more than the job disk limit of 8 MiB"):
+        run_build(tmp_path, tmp_path / "m", limits=BuildLimits(disk_bytes=8 * 2**20),
+                  builder=f"{FAKES}:writes_a_big_file", work_dir=tmp_path / "w")
+    assert (tmp_path / "w" / "big.bin").stat().st_size <= 8 * 2**20
+
+
+def test_files_adding_up_past_the_disk_limit_stop_the_build(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    with pytest.raises(BuildFailedError, match="disk limit") as e:
+        run_build(tmp_path, tmp_path / "m", limits=BuildLimits(disk_bytes=16 * 2**20),
+                  builder=f"{FAKES}:writes_many_files", work_dir=tmp_path / "w")
+    assert e.value.details["limit"] == "disk_bytes"
+    assert time.monotonic() - t0 < 20
+
+
+def test_an_upload_is_unpacked_in_the_build_process(tmp_path: Path) -> None:
+    import io
+    import tarfile
+
+    from app.buildproc import Unpack
+    from core.io.archive import Limits
+
+    scene = tmp_path / "src"
+    (scene / "images").mkdir(parents=True)
+    (scene / "images" / "a.png").write_bytes(b"")
+    (scene / "cameras.json").write_text(
+        '{"images": [{"file": "images/a.png", "split": "train", "width": 4, "height": 3, '
+        '"K": [[2, 0, 2], [0, 2, 1.5], [0, 0, 1]], "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], '
+        '"t": [0, 0, 0]}]}')
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tf:
+        tf.add(scene, arcname="scene")
+    (tmp_path / "upload").write_bytes(buf.getvalue())
+    seen: list[str] = []
+    unpack = Unpack(tmp_path / "upload", tmp_path / "x", Limits(1 << 20, 10))
+    run_build(tmp_path / "unused", tmp_path / "m", limits=BuildLimits(), unpack=unpack,
+              builder=f"{FAKES}:lists_its_scene", progress=lambda s, f: seen.append(s))
+    assert (tmp_path / "m" / "built").read_text() == "cameras.json\nimages"
+    assert seen == ["unpacking the upload"]
+    bad = Unpack(tmp_path / "upload", tmp_path / "y", Limits(1 << 20, 2))
+    with pytest.raises(InvalidInputError, match="more than 2 entries"):
+        run_build(tmp_path / "unused", tmp_path / "m2", limits=BuildLimits(), unpack=bad,
+                  builder=f"{FAKES}:lists_its_scene")
+    assert not (tmp_path / "y").exists()

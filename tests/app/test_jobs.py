@@ -124,7 +124,9 @@ def test_failed_job_names_its_stage_and_leaves_no_work_dir(tmp_path: Path) -> No
 def test_leftover_work_and_staging_dirs_are_removed(tmp_path: Path) -> None:
     from app.jobs import remove_leftovers
 
-    for name in (".a.work", ".b.staging-x1y2", ".uploads", "demo"):
+    for name in (".a.work", ".b.staging-x1y2", ".uploads", ".uploads/0f1e", "demo"):
         (tmp_path / name).mkdir()
-    assert remove_leftovers(tmp_path) == [".a.work", ".b.staging-x1y2"]
+    (tmp_path / ".uploads" / "0f1e" / "upload").write_bytes(b"an interrupted job's upload")
+    assert remove_leftovers(tmp_path) == [".a.work", ".b.staging-x1y2", ".uploads/0f1e"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".uploads", "demo"]
+    assert not any((tmp_path / ".uploads").iterdir())

@@ -10,9 +10,15 @@ from pathlib import Path
 
 import pytest
 
-from app.archive import Limits, extract_archive, safe_member_path, scene_root_of
-from app.errors import PayloadTooLargeError, UnsupportedMediaTypeError
 from core.errors import InvalidInputError, SceneFormatError
+from core.io.archive import (
+    ArchiveTooLargeError,
+    Limits,
+    archive_kind,
+    extract_archive,
+    safe_member_path,
+    scene_root_of,
+)
 
 BIG = Limits(max_bytes=10 << 20, max_files=100)
 
@@ -106,15 +112,15 @@ def test_compression_bombs_stop_at_the_limit(tmp_path: Path) -> None:
     zeros = b"\x00" * (8 << 20)  # 8 MiB of zeros compresses to a few KiB
     tgz = tar_bytes([file_info("scene/cloud.ply", zeros)])
     assert len(tgz) < 100_000
-    with pytest.raises(PayloadTooLargeError):
+    with pytest.raises(ArchiveTooLargeError):
         extract(tgz, tmp_path / "t", small)
     zbomb = zip_bytes({"cloud.ply": zeros})
     assert len(zbomb) < 100_000
-    with pytest.raises(PayloadTooLargeError):
+    with pytest.raises(ArchiveTooLargeError):
         extract(zbomb, tmp_path / "z", small)
     # many small files add up too
     many = tar_bytes([file_info(f"f{i}", b"x" * 300_000) for i in range(5)])
-    with pytest.raises(PayloadTooLargeError):
+    with pytest.raises(ArchiveTooLargeError):
         extract(many, tmp_path / "m", small)
 
 
@@ -123,20 +129,20 @@ def test_zip_that_lies_about_sizes_is_refused(tmp_path: Path) -> None:
     # shrink the declared uncompressed size in the central directory (offset 24 in the entry)
     cd = data.rfind(b"PK\x01\x02")
     data[cd + 24:cd + 28] = (10).to_bytes(4, "little")
-    with pytest.raises((InvalidInputError, PayloadTooLargeError)):
+    with pytest.raises((InvalidInputError, ArchiveTooLargeError)):
         extract(bytes(data), tmp_path / "z")
 
 
 def test_too_many_entries(tmp_path: Path) -> None:
     data = tar_bytes([file_info(f"f{i}", b"") for i in range(20)])
-    with pytest.raises(PayloadTooLargeError, match="entries"):
+    with pytest.raises(ArchiveTooLargeError, match="entries"):
         extract(data, tmp_path / "t", Limits(1 << 20, 10))
 
 
 def test_duplicates_garbage_and_no_scene(tmp_path: Path) -> None:
     with pytest.raises(InvalidInputError, match="duplicate"):
         extract(tar_bytes([file_info("a", b"1"), file_info("a", b"2")]), tmp_path / "d")
-    with pytest.raises(UnsupportedMediaTypeError):
+    with pytest.raises(InvalidInputError, match="must be a tar"):
         extract(b"plain text, no archive", tmp_path / "g")
     with pytest.raises(InvalidInputError):
         extract(b"\x1f\x8b" + b"\x00" * 50, tmp_path / "gz")
@@ -144,3 +150,18 @@ def test_duplicates_garbage_and_no_scene(tmp_path: Path) -> None:
             tmp_path / "n")
     with pytest.raises(SceneFormatError):
         scene_root_of(tmp_path / "n")
+
+
+def test_a_zip_with_too_many_entries_is_refused_before_any_is_written(tmp_path: Path) -> None:
+    data = zip_bytes({f"f{i}": b"x" for i in range(20)})
+    with pytest.raises(ArchiveTooLargeError, match="more than 10 entries"):
+        extract(data, tmp_path / "z", Limits(1 << 20, 10))
+    assert not any((tmp_path / "z").iterdir())
+
+
+def test_archive_kind_from_the_first_bytes() -> None:
+    assert archive_kind(zip_bytes({"a": b"1"})[:512]) == "zip"
+    assert archive_kind(tar_bytes([file_info("a", b"1")])[:512]) == "tar.gz"
+    assert archive_kind(tar_bytes([file_info("a", b"1")], "w")[:512]) == "tar"
+    assert archive_kind(tar_bytes([file_info("a", b"1")], "w:xz")[:512]) == "tar.xz"
+    assert archive_kind(b"hello") is None

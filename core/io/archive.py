@@ -2,8 +2,14 @@
 
 Refused: absolute paths, '..' components, backslashes or drive letters, links (symbolic or
 hard), devices and FIFOs, more than ``max_files`` entries, more than ``max_bytes`` of
-extracted data (counted on the decompressed stream, so a compression bomb stops at the
-limit). Only regular files and directories are written, with default permissions.
+extracted data. Every member is checked before any of its data is written: a zip's whole
+central directory (count and declared sizes) before the first file, a tar stream's member
+header before its data, and the bytes are counted on the decompressed stream, so a
+compression bomb stops at the limit. Only regular files and directories are written, with
+default permissions.
+
+The server only sniffs an upload's first bytes (``archive_kind``); ``unpack_scene`` runs in
+the map build's own process (app.buildproc), under the job's limits.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import bz2
 import gzip
 import lzma
+import shutil
 import stat
 import tarfile
 import zipfile
@@ -19,8 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import IO
 
-from app.errors import PayloadTooLargeError, UnsupportedMediaTypeError
 from core.errors import InvalidInputError, SceneFormatError
+from core.io.scenes import read_scene
 
 _CHUNK = 1 << 20
 
@@ -31,6 +38,12 @@ class Limits:
     max_files: int
 
 
+class ArchiveTooLargeError(InvalidInputError):
+    """The archive has more entries or unpacks to more bytes than its limits."""
+
+    code = "payload_too_large"
+
+
 class _Budget:
     def __init__(self, limits: Limits) -> None:
         self.limits, self.bytes, self.files = limits, 0, 0
@@ -38,14 +51,14 @@ class _Budget:
     def entry(self) -> None:
         self.files += 1
         if self.files > self.limits.max_files:
-            raise PayloadTooLargeError(
+            raise ArchiveTooLargeError(
                 f"archive has more than {self.limits.max_files} entries",
                 max_files=self.limits.max_files)
 
     def spend(self, n: int) -> None:
         self.bytes += n
         if self.bytes > self.limits.max_bytes:
-            raise PayloadTooLargeError(
+            raise ArchiveTooLargeError(
                 f"archive unpacks to more than {self.limits.max_bytes} bytes",
                 max_unpacked_bytes=self.limits.max_bytes)
 
@@ -115,6 +128,9 @@ def _extract_zip(fileobj: IO[bytes], root: Path, budget: _Budget) -> None:
     try:
         with zipfile.ZipFile(fileobj) as zf:
             infos = zf.infolist()
+            if len(infos) > budget.limits.max_files:
+                budget.files = len(infos) - 1
+                budget.entry()
             if sum(i.file_size for i in infos) > budget.limits.max_bytes:
                 budget.spend(budget.limits.max_bytes + 1)
             for info in infos:
@@ -147,6 +163,21 @@ def _extract_tar(stream: IO[bytes], root: Path, budget: _Budget) -> None:
         raise InvalidInputError(f"archive is not a valid (or is a truncated) tar file: {e}") from e
 
 
+def archive_kind(head: bytes) -> str | None:
+    """'zip', 'tar.gz', 'tar.bz2', 'tar.xz' or 'tar' from a file's first 512 bytes; None when
+    it is none of them (nothing is decompressed or parsed)."""
+    if head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+        return "zip"
+    for magic, kind in ((b"\x1f\x8b", "tar.gz"), (b"BZh", "tar.bz2"),
+                        (b"\xfd7zXZ\x00", "tar.xz")):
+        if head.startswith(magic):
+            return kind
+    return "tar" if head[257:262] == b"ustar" else None
+
+
+NOT_AN_ARCHIVE = "scene archive must be a tar (optionally gzip, bzip2 or xz compressed) or zip file"
+
+
 def _decompressed(head: bytes, fileobj: IO[bytes]) -> IO[bytes] | None:
     """The tar stream of a (compressed) tar file; None if it is none of the known kinds.
     Closing a decompressor leaves ``fileobj`` open."""
@@ -167,13 +198,12 @@ def extract_archive(fileobj: IO[bytes], dest: Path, limits: Limits) -> None:
     head = fileobj.read(512)
     fileobj.seek(0)
     budget = _Budget(limits)
-    if head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+    if archive_kind(head) == "zip":
         _extract_zip(fileobj, dest, budget)
         return
     raw = _decompressed(head, fileobj)
     if raw is None:
-        raise UnsupportedMediaTypeError(
-            "scene archive must be a tar (optionally gzip, bzip2 or xz compressed) or zip file")
+        raise InvalidInputError(NOT_AN_ARCHIVE)
     # tar headers and padding add at most a few KiB per entry on top of the file data
     reader = _CountingReader(raw, budget, slack=1024 * (limits.max_files + 16))
     _extract_tar(reader, dest, budget)  # type: ignore[arg-type]
@@ -188,3 +218,21 @@ def scene_root_of(extracted: Path) -> Path:
         return tops[0]
     raise SceneFormatError("archive holds no scene: cameras.json must be at its top level "
                            "or inside its single top-level directory")
+
+
+def unpack_scene(archive: str | Path, dest: str | Path, limits: Limits) -> Path:
+    """Extract the scene archive file ``archive`` into the new directory ``dest`` (removed
+    again when anything fails) and return the scene directory in it (its root or its single
+    top directory), checked to hold training images. Raises InvalidInputError (its
+    ArchiveTooLargeError past ``limits``) or SceneFormatError in words."""
+    dest = Path(dest)
+    try:
+        with open(archive, "rb") as f:
+            extract_archive(f, dest, limits)
+        scene = scene_root_of(dest)
+        if not read_scene(scene).split("train"):
+            raise SceneFormatError("the scene has no images in the 'train' split")
+        return scene
+    except BaseException:
+        shutil.rmtree(dest, ignore_errors=True)
+        raise
