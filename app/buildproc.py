@@ -50,6 +50,12 @@ class BuildFailedError(ScanlocError):
     code = "build_failed"
 
 
+class BuildCancelledError(ScanlocError):
+    """The build was stopped because its job was cancelled."""
+
+    code = "cancelled"
+
+
 @dataclass(frozen=True)
 class BuildLimits:
     """0 = no limit. ``memory_bytes``: the build process's address space; ``cpu_s``: its CPU
@@ -78,12 +84,14 @@ BUILDER = "core.build.mapbuild:build_map"
 
 def run_build(scene_dir: str | Path, out_dir: str | Path, *, limits: BuildLimits,
               progress: Progress | None = None, builder: str = BUILDER,
-              unpack: Unpack | None = None, **kwargs: Any) -> None:
+              unpack: Unpack | None = None, cancelled: Callable[[], bool] | None = None,
+              **kwargs: Any) -> None:
     """``build_map(scene_dir, out_dir, progress=..., **kwargs)`` in a child process under
     ``limits`` (with ``unpack``: on the scene unpacked from an uploaded archive, not
-    ``scene_dir``); raises what the build raised (ScanlocError subclasses by name) or
-    BuildFailedError. ``builder`` ("module:function") names the build function the child
-    imports (tests name misbehaving ones)."""
+    ``scene_dir``); raises what the build raised (ScanlocError subclasses by name),
+    BuildFailedError, or BuildCancelledError once ``cancelled()`` is true (checked every
+    POLL_S; the process is killed). ``builder`` ("module:function") names the build
+    function the child imports (tests name misbehaving ones)."""
     ctx = multiprocessing.get_context("spawn")
     receive, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, name="scanloc-build", daemon=True,
@@ -97,7 +105,7 @@ def run_build(scene_dir: str | Path, out_dir: str | Path, *, limits: BuildLimits
     watched += [unpack.dest] if unpack is not None else []
     disk = DiskWatch(watched, out.parent, f".{out.name}.staging-", limits.disk_bytes)
     try:
-        result = _relay(receive, proc, progress, limits, t0, disk)
+        result = _relay(receive, proc, progress, limits, t0, disk, cancelled)
     finally:
         if proc.is_alive():
             proc.kill()
@@ -143,9 +151,13 @@ def _tree_bytes(root: Path) -> int:
 
 
 def _relay(receive: Connection, proc: Any, progress: Progress | None, limits: BuildLimits,
-           t0: float, disk: DiskWatch) -> tuple[str, ...] | None:
+           t0: float, disk: DiskWatch, cancelled: Callable[[], bool] | None
+           ) -> tuple[str, ...] | None:
     """Messages of the child until its result (None when it ended without one)."""
     while True:
+        if cancelled is not None and cancelled():
+            proc.kill()
+            raise BuildCancelledError("the job was cancelled (DELETE /jobs/{id})")
         if limits.wall_s and time.monotonic() - t0 > limits.wall_s:
             proc.kill()
             raise BuildFailedError(f"the build ran longer than the job time limit of "

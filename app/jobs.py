@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from app.buildproc import BuildLimits, Unpack, run_build
+from app.buildproc import BuildCancelledError, BuildLimits, Unpack, run_build
 from app.errors import ConflictError, JobNotFoundError
 from app.registry import MapRegistry
 from core.errors import ScanlocError
@@ -36,7 +36,9 @@ log = logging.getLogger(__name__)
 ACTIVE = ("queued", "running")
 INTERRUPTED = "interrupted by restart"
 BuildFn = Callable[..., Any]  # core.build.mapbuild.build_map's signature
-JobState = Literal["queued", "running", "succeeded", "failed"]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+JOB_STATES: tuple[JobState, ...] = ("queued", "running", "succeeded", "failed", "cancelled")
+CANCELLED = "cancelled by a client (DELETE /jobs/{id})"
 JobSource = Literal["upload", "scene_path"]
 
 _SCHEMA = """
@@ -133,6 +135,32 @@ class JobStore:
         sets = ", ".join(f"{k} = ?" for k in fields)
         with self._lock:
             self._db.execute(f"UPDATE jobs SET {sets} WHERE id = ?", (*fields.values(), job_id))
+
+    def list_jobs(self, state: JobState | None = None, map_id: str | None = None,
+             limit: int = 100) -> list[Job]:
+        """Jobs newest first, of one state and / or one map when given."""
+        where, args = [], []
+        for col, val in (("state", state), ("map_id", map_id)):
+            if val is not None:
+                where.append(f"{col} = ?")
+                args.append(val)
+        sql = (f"SELECT id FROM jobs {'WHERE ' + ' AND '.join(where) if where else ''} "
+               "ORDER BY created_at DESC, rowid DESC LIMIT ?")
+        with self._lock:
+            ids = [str(r[0]) for r in self._db.execute(sql, (*args, limit)).fetchall()]
+        return [self.get(i) for i in ids]
+
+    def queue_position(self, job: Job) -> int | None:
+        """1 for the queued job that starts next, 2 for the one after, ...; None unless
+        ``job`` is queued."""
+        if job.state != "queued":
+            return None
+        with self._lock:
+            row = self._db.execute(
+                "SELECT count(*) FROM jobs WHERE state = 'queued' AND (created_at < ? OR "
+                "(created_at = ? AND rowid < (SELECT rowid FROM jobs WHERE id = ?)))",
+                (job.created_at, job.created_at, job.id)).fetchone()
+        return int(row[0]) + 1
 
     def active_for_map(self, map_id: str) -> str | None:
         with self._lock:
@@ -236,6 +264,7 @@ class JobManager:
         self._threads = [threading.Thread(target=self._work, name=f"scanloc-job-{i}",
                                           daemon=True) for i in range(workers)]
         self._submit_lock = threading.Lock()
+        self._cancel: dict[str, threading.Event] = {}  # of the jobs not ended
 
     def start(self) -> None:
         n = self.store.mark_interrupted()
@@ -261,23 +290,61 @@ class JobManager:
         """409 when ``map_id`` has a queued or running job."""
         active = self.store.active_for_map(map_id)
         if active is not None:
-            raise ConflictError(f"map {map_id!r} has a job in progress", code="job_in_progress",
+            raise ConflictError(f"map {map_id!r} has a job in progress (cancel it with DELETE "
+                                f"/jobs/{active})", code="job_in_progress",
                                 map_id=map_id, job_id=active)
 
     def submit(self, req: BuildRequest) -> Job:
         with self._submit_lock:  # one active job per map id
             self.ensure_idle(req.map_id)
             job = self.store.create(req)
+            self._cancel[job.id] = threading.Event()
         self._queue.put((job.id, req))
         log.info("job %s queued: build map %r (preset %s)", job.id, req.map_id, req.preset)
         return job
+
+    def cancel(self, job_id: str, wait_s: float = 10.0) -> Job:
+        """Cancel a queued or running job (409 once it has ended): a queued one never starts,
+        a running one's build process is killed (its work dir removed, the map served before
+        stays). Returns the job, cancelled, after at most ``wait_s`` for a running build to
+        stop (still running when a build cannot be stopped: a custom build function)."""
+        with self._submit_lock:
+            job = self.store.get(job_id)
+            event = self._cancel.get(job_id)
+            if job.state not in ACTIVE or event is None:
+                raise ConflictError(f"job {job_id!r} has ended ({job.state}): nothing to cancel",
+                                    code="job_ended", job_id=job_id, state=job.state)
+            event.set()
+            if job.state == "queued":  # the worker skips it when it comes to it
+                self.store.update(job_id, state="cancelled", error=CANCELLED,
+                                  finished_at=time.time())
+        deadline = time.monotonic() + wait_s
+        while self.store.get(job_id).state == "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        log.info("job %s cancelled", job_id)
+        return self.store.get(job_id)
 
     def _work(self) -> None:
         while (item := self._queue.get()) is not None:
             self._run(*item)
 
     def _run(self, job_id: str, req: BuildRequest) -> None:
-        self.store.update(job_id, state="running", started_at=time.time(), stage="starting")
+        with self._submit_lock:
+            event = self._cancel.get(job_id) or threading.Event()
+            if event.is_set():  # cancelled while queued
+                self._cancel.pop(job_id, None)
+                if req.cleanup_dir is not None:
+                    shutil.rmtree(req.cleanup_dir, ignore_errors=True)
+                return
+            self.store.update(job_id, state="running", started_at=time.time(),
+                              stage="starting")
+        try:
+            self._build(job_id, req, event)
+        finally:
+            with self._submit_lock:
+                self._cancel.pop(job_id, None)
+
+    def _build(self, job_id: str, req: BuildRequest, event: threading.Event) -> None:
         last = 0.0
         current = ["starting"]  # the latest stage, written or not (a failure names it)
 
@@ -294,9 +361,16 @@ class JobManager:
         try:
             extra = {"unpack": req.unpack} if req.unpack is not None else {}
             self.build(req.scene_dir, out, preset=req.preset, overrides=req.overrides,
-                       work_dir=work, progress=progress, **extra)
+                       work_dir=work, progress=progress, cancelled=event.is_set, **extra)
             m = self.registry.load(req.map_id)
             shutil.rmtree(work, ignore_errors=True)
+        except BuildCancelledError:
+            shutil.rmtree(work, ignore_errors=True)
+            for staging in out.parent.glob(f".{out.name}.staging-*"):
+                shutil.rmtree(staging, ignore_errors=True)
+            self.store.update(job_id, state="cancelled", error=CANCELLED, stage=current[0],
+                              finished_at=time.time())
+            log.info("job %s (map %r) cancelled in stage %r", job_id, req.map_id, current[0])
         except Exception as e:  # a failed build is a failed job, never a crash
             msg = e.message if isinstance(e, ScanlocError) else f"internal error: {e!r}"
             log.error("job %s (map %r) failed in stage %r: %s", job_id, req.map_id, current[0],

@@ -53,8 +53,8 @@ MAP_INFO: dict[str, Any] = {
 JOB: dict[str, Any] = {
     "id": "0123456789abcdef0123456789abcdef", "map_id": "office", "preset": "fast",
     "source": "upload", "state": "running",
-    "progress": {"stage": "matcher", "fraction": 0.42, "eta_s": 95.0}, "error": None,
-    "map_version": None, "created_at": "2026-12-16T15:00:00.000Z",
+    "progress": {"stage": "matcher", "fraction": 0.42, "eta_s": 95.0},
+    "queue_position": None, "error": None, "map_version": None, "created_at": "2026-12-16T15:00:00.000Z",
     "started_at": "2026-12-16T15:00:01.250Z", "finished_at": None,
 }
 
@@ -85,6 +85,11 @@ _ERRORS: dict[int, dict[str, Any]] = {
 _ERRORS_BY_ROUTE: dict[tuple[str, str, int], dict[str, Any]] = {
     ("get", "/jobs/{job_id}", 404): _error("job_not_found", "no job "
                                           "'0123456789abcdef0123456789abcdef'"),
+    ("delete", "/jobs/{job_id}", 404): _error("job_not_found", "no job "
+                                             "'0123456789abcdef0123456789abcdef'"),
+    ("delete", "/jobs/{job_id}", 409): _error(
+        "job_ended", "job '0123456789abcdef0123456789abcdef' has ended (succeeded): nothing "
+        "to cancel", job_id="0123456789abcdef0123456789abcdef", state="succeeded"),
     ("post", "/localize", 409): _error(
         "no_preview", "map 'demo' was built without a preview cloud, so render=true has "
         "nothing to draw: rebuild the map", map_id="demo"),
@@ -104,8 +109,14 @@ _OK: dict[tuple[str, str, int], Any] = {
     ("get", "/maps", 200): {"default_map": "demo", "maps": [MAP_INFO], "failed": None},
     ("get", "/maps/{map_id}", 200): MAP_INFO,
     ("post", "/maps", 202): JOB | {"state": "queued", "progress": {
-        "stage": None, "fraction": 0.0, "eta_s": None}, "started_at": None},
+        "stage": None, "fraction": 0.0, "eta_s": None}, "queue_position": 1,
+        "started_at": None},
     ("get", "/jobs/{job_id}", 200): JOB,
+    ("get", "/jobs", 200): {"jobs": [JOB]},
+    ("delete", "/jobs/{job_id}", 200): JOB | {
+        "state": "cancelled", "progress": {"stage": "matcher", "fraction": 0.42, "eta_s": None},
+        "error": "cancelled by a client (DELETE /jobs/{id})",
+        "finished_at": "2026-12-16T15:00:40.500Z"},
     ("get", "/metrics", 200): (
         "# HELP scanloc_http_requests_total HTTP requests by route and status\n"
         "# TYPE scanloc_http_requests_total counter\n"

@@ -271,11 +271,17 @@ class JobInfo(BaseModel):
     source: JobSource
     state: JobState
     progress: JobProgress
+    queue_position: int | None = Field(
+        default=None, ge=1, description="while queued: 1 = the next job to start")
     error: str | None
     map_version: str | None = Field(description="version of the map built (on success)")
     created_at: str
     started_at: str | None
     finished_at: str | None
+
+
+class JobList(BaseModel):
+    jobs: list[JobInfo] = Field(description="newest first")
 
 
 class CreateMapRequest(BaseModel):

@@ -245,7 +245,7 @@ async def _submit(state: AppState, raw: dict[str, Any], upload: UploadFile | Non
         source = "scene_path"
     job = state.jobs.submit(BuildRequest(map_id, req.preset, req.config, scene, source, cleanup,
                                          unpack))
-    return job_info(job)
+    return job_info(job, state.jobs.store)
 
 
 # the map exists once its job has succeeded; what POST /maps creates at once is the job
@@ -254,7 +254,10 @@ _JOB_LINK: Responses = {202: {
     "description": "the build job (also in the Location header)",
     "links": {"GetJob": {"operationId": "get_job",
                          "parameters": {"job_id": "$response.body#/id"},
-                         "description": "poll the job: the map is served once it has succeeded"}}}}
+                         "description": "poll the job: the map is served once it has succeeded"},
+              "CancelJob": {"operationId": "cancel_job",
+                            "parameters": {"job_id": "$response.body#/id"},
+                            "description": "cancel the build (the map served before stays)"}}}}
 _DEFAULT_MAP_LINKS: Responses = {200: {"links": {
     f"{name}DefaultMap": {"operationId": op,
                           "parameters": {"map_id": "$response.body#/default_map"}}

@@ -37,7 +37,7 @@ from .errors import (
 )
 from .images import ImageInput, encode_image
 from .intrinsics import Intrinsics
-from .models import Job, Localization, MapInfo, MapList
+from .models import Job, JobState, Localization, MapInfo, MapList
 
 __all__ = ["Client"]
 
@@ -325,19 +325,47 @@ class Client:
         jid = job_id.id if isinstance(job_id, Job) else job_id
         return Job.from_json(self._object(self._request("GET", _path("jobs", jid))))
 
-    def wait(self, job_id: str | Job, timeout: float = 1800.0, poll: float = 1.0) -> Job:
+    def jobs(self, state: JobState | None = None, map_id: str | None = None,
+             limit: int = 100) -> list[Job]:
+        """GET /jobs (admin): the build jobs, newest first, optionally of one state and one
+        map."""
+        params = {"limit": str(limit)}
+        if state is not None:
+            params["state"] = state
+        if map_id is not None:
+            params["map_id"] = map_id
+        body = self._object(self._request("GET", "/jobs", params=params))
+        items = body.get("jobs")
+        if not isinstance(items, list):
+            raise InvalidResponse(None, "invalid_response", "not a job list (no 'jobs' array)")
+        return [Job.from_json(j) for j in items]
+
+    def cancel(self, job_id: str | Job) -> Job:
+        """DELETE /jobs/{id} (admin): cancel a queued or running build; returns the job
+        (state ``cancelled``; the map served before stays). Conflict (code ``job_ended``)
+        once the job has ended."""
+        jid = job_id.id if isinstance(job_id, Job) else job_id
+        return Job.from_json(self._object(self._request("DELETE", _path("jobs", jid),
+                                                        idempotent=False)))
+
+    def wait(self, job_id: str | Job, timeout: float = 1800.0, poll: float = 1.0,
+             on_progress: Callable[[Job], None] | None = None) -> Job:
         """Poll the job every ``poll`` seconds until it is done; returns it once succeeded
-        (the map is then served). Raises JobFailed (``.job``: its record, the error in its
-        message) when it failed, WaitTimeout (``.job``: its last record; the job keeps
-        running) when it is not done within ``timeout`` seconds."""
+        (the map is then served). ``on_progress`` is called with each record polled (e.g.
+        ``lambda j: print(j.progress.stage, j.progress.fraction, j.progress.eta_s)``).
+        Raises JobFailed (``.job``: its record, the error in its message) when it failed or
+        was cancelled, WaitTimeout (``.job``: its last record; the job keeps running) when it
+        is not done within ``timeout`` seconds."""
         if poll <= 0 or timeout < 0:
             raise ValueError("poll must be > 0 and timeout >= 0 (seconds)")
         deadline = self._clock() + timeout
         while True:
             job = self.job(job_id)
+            if on_progress is not None:
+                on_progress(job)
             if job.state == "succeeded":
                 return job
-            if job.state == "failed":
+            if job.state in ("failed", "cancelled"):
                 raise JobFailed(job)
             left = deadline - self._clock()
             if left <= 0:

@@ -34,7 +34,8 @@ __all__ = [
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 Matrix = tuple[tuple[float, ...], ...]
-JobState = Literal["queued", "running", "succeeded", "failed"]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 
 
 def _vec(v: Any, n: int, name: str) -> tuple[float, ...]:
@@ -286,16 +287,19 @@ class MapList:
 
 @dataclass(frozen=True)
 class JobProgress:
-    """The running stage (None before it starts) and the fraction done, 0..1."""
+    """The running stage (None before it starts), the fraction done, 0..1, and the seconds
+    left at the rate so far (None before 2 % or when not running)."""
 
     stage: str | None
     fraction: float
+    eta_s: float | None = None
 
 
 @dataclass(frozen=True)
 class Job:
-    """A map-building job (GET /jobs/{id}). state: queued, running, succeeded or failed;
-    error: why it failed; map_version: the map built (on success); times ISO 8601 UTC."""
+    """A map-building job (GET /jobs/{id}). state: queued, running, succeeded, failed or
+    cancelled; error: why it failed (or that it was cancelled); map_version: the map built
+    (on success); queue_position: while queued, 1 = the next to start; times ISO 8601 UTC."""
 
     id: str
     map_id: str
@@ -308,11 +312,12 @@ class Job:
     created_at: str
     started_at: str | None
     finished_at: str | None
+    queue_position: int | None = None
 
     @property
     def done(self) -> bool:
-        """True once the job has succeeded or failed."""
-        return self.state in ("succeeded", "failed")
+        """True once the job has succeeded, failed or been cancelled."""
+        return self.state in ("succeeded", "failed", "cancelled")
 
     @property
     def succeeded(self) -> bool:
@@ -322,15 +327,18 @@ class Job:
     def from_json(cls, d: Mapping[str, Any]) -> Job:
         try:
             state = d["state"]
-            if state not in ("queued", "running", "succeeded", "failed"):
+            if state not in JOB_STATES:
                 raise ValueError(f"unknown job state {state!r}")
             p = d.get("progress") or {}
+            eta, pos = p.get("eta_s"), d.get("queue_position")
             return cls(id=str(d["id"]), map_id=str(d["map_id"]), preset=str(d.get("preset")),
                        source=str(d.get("source")), state=state,
-                       progress=JobProgress(p.get("stage"), float(p.get("fraction") or 0.0)),
+                       progress=JobProgress(p.get("stage"), float(p.get("fraction") or 0.0),
+                                            None if eta is None else float(eta)),
                        error=d.get("error"), map_version=d.get("map_version"),
                        created_at=str(d.get("created_at") or ""),
-                       started_at=d.get("started_at"), finished_at=d.get("finished_at"))
+                       started_at=d.get("started_at"), finished_at=d.get("finished_at"),
+                       queue_position=None if pos is None else int(pos))
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise InvalidResponse(None, "invalid_response",
                                   f"not a job ({type(e).__name__}: {e})") from e

@@ -287,6 +287,45 @@ async def test_bad_archives_are_failed_jobs_unpacked_in_the_build_process(
     assert not any((models / ".uploads").iterdir())
 
 
+async def test_jobs_are_listed_and_a_running_build_is_cancelled(models: Path, demo: Demo
+                                                                ) -> None:
+    """Issue 30 item 3: GET /jobs lists (newest first, by state), DELETE /jobs/{id} stops a
+    real build: the job is cancelled, its work dir is gone, the old map keeps serving; a
+    second DELETE is a 409, an unknown job a 404 (were: GET /jobs 404, DELETE 405)."""
+    before = {p.name: p.read_bytes() for p in (models / "demo").iterdir()}
+    async with serve(models) as (app, c):
+        old_version = app.state.scanloc.registry.get("demo").version
+        r = await c.post("/maps", headers=ADMIN,
+                         data={"map_id": "demo", "config": json.dumps(QUICK_OVERRIDES)},
+                         files={"archive": ("s.tgz", targz(demo.scene), "application/gzip")})
+        assert r.status_code == 202, r.text
+        job_id = r.json()["id"]
+        with anyio.fail_after(60):
+            while (await c.get(f"/jobs/{job_id}", headers=ADMIN)).json()["state"] != "running":
+                await anyio.sleep(0.1)
+        listed = (await c.get("/jobs", headers=ADMIN, params={"state": "running"})).json()
+        assert [j["id"] for j in listed["jobs"]] == [job_id]
+        assert (await c.get("/jobs", headers=ADMIN, params={"state": "failed"})).json() == {
+            "jobs": []}
+        assert_error(await c.get("/jobs", headers=ADMIN, params={"state": "done"}), 422)
+        r = await c.delete(f"/jobs/{job_id}", headers=ADMIN)
+        assert r.status_code == 200, r.text
+        assert r.json()["state"] == "cancelled"
+        assert r.json()["finished_at"]
+        assert_error(await c.delete(f"/jobs/{job_id}", headers=ADMIN), 409, "job_ended")
+        assert_error(await c.delete(f"/jobs/{'0' * 32}", headers=ADMIN), 404)
+        assert not (models / ".demo.work").exists()
+        assert not list(models.glob(".demo.staging-*"))
+        assert app.state.scanloc.registry.get("demo").version == old_version
+        q = demo.queries[0]
+        r = await c.post("/localize", files=image_file(q.data), data=q.form())
+        assert r.json()["map_version"] == old_version
+        assert (await c.get("/jobs", headers=ADMIN)).json()["jobs"][0]["state"] == "cancelled"
+        assert 'scanloc_jobs{state="cancelled"} 1.0' in (await c.get("/metrics")).text
+    assert {p.name: p.read_bytes() for p in (models / "demo").iterdir()} == before
+    assert not any((models / ".uploads").iterdir())
+
+
 async def test_upload_size_limit(models: Path, demo: Demo) -> None:
     async with serve(models, max_upload_bytes=1000) as (_, c):
         r = await c.post("/maps", headers=ADMIN, data={"map_id": "x"},

@@ -128,3 +128,13 @@ def test_an_upload_is_unpacked_in_the_build_process(tmp_path: Path) -> None:
         run_build(tmp_path / "unused", tmp_path / "m2", limits=BuildLimits(), unpack=bad,
                   builder=f"{FAKES}:lists_its_scene")
     assert not (tmp_path / "y").exists()
+
+
+def test_a_cancelled_build_is_stopped(tmp_path: Path) -> None:
+    from app.buildproc import BuildCancelledError
+
+    t0 = time.monotonic()
+    with pytest.raises(BuildCancelledError, match="cancelled"):
+        run_build(tmp_path, tmp_path / "m", limits=BuildLimits(), builder=f"{FAKES}:hangs",
+                  cancelled=lambda: time.monotonic() - t0 > 1.0)
+    assert time.monotonic() - t0 < 15

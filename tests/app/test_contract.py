@@ -213,7 +213,8 @@ def test_operation_ids_are_the_handlers_names() -> None:
     doc = json.loads(openapi_text())
     ids = sorted(op["operationId"] for path in doc["paths"].values() for op in path.values())
     assert ids == sorted(["localize", "create_map", "list_maps", "get_map", "delete_map",
-                          "get_job", "healthz", "readyz", "metrics"])
+                          "get_job", "list_jobs", "cancel_job", "healthz", "readyz",
+                          "metrics"])
     links = [link["operationId"] for path in doc["paths"].values() for op in path.values()
              for resp in op.get("responses", {}).values()
              for link in resp.get("links", {}).values()]

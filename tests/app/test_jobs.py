@@ -130,3 +130,57 @@ def test_leftover_work_and_staging_dirs_are_removed(tmp_path: Path) -> None:
     assert remove_leftovers(tmp_path) == [".a.work", ".b.staging-x1y2", ".uploads/0f1e"]
     assert sorted(p.name for p in tmp_path.iterdir()) == [".uploads", "demo"]
     assert not any((tmp_path / ".uploads").iterdir())
+
+
+def test_jobs_are_listed_queued_in_order_and_cancelled(tmp_path: Path) -> None:
+    """Issue 30 item 3: list (newest first, by state / map), queue position, cancel of a
+    queued job (never starts) and of a running one (its build stops, its work dir goes),
+    409 once a job has ended."""
+    release = threading.Event()
+    started: list[str] = []
+
+    def build(scene, out, **kw):
+        started.append(out.name)
+        (kw["work_dir"]).mkdir(parents=True, exist_ok=True)
+        kw["progress"]("features3d: detecting", 0.3)
+        while not kw["cancelled"]():  # as run_build: it polls cancelled() and stops
+            if release.wait(0.02):
+                raise SceneFormatError("released")
+        from app.buildproc import BuildCancelledError
+        raise BuildCancelledError("stopped")
+
+    store = JobStore(tmp_path / ".jobs.sqlite3")
+    mgr = JobManager(store, MapRegistry(tmp_path), workers=1, build=build)
+    mgr.start()
+    a = mgr.submit(BuildRequest("a", "fast", None, tmp_path, "scene_path"))
+    upload = tmp_path / ".uploads" / "b"
+    upload.mkdir(parents=True)
+    b = mgr.submit(BuildRequest("b", "fast", None, tmp_path, "upload", cleanup_dir=upload))
+    c = mgr.submit(BuildRequest("c", "fast", None, tmp_path, "scene_path"))
+    wait_for(lambda: store.get(a.id).state == "running")
+    assert [j.id for j in store.list_jobs()] == [c.id, b.id, a.id]
+    assert [j.id for j in store.list_jobs(state="queued")] == [c.id, b.id]
+    assert [j.id for j in store.list_jobs(map_id="b")] == [b.id]
+    assert [j.id for j in store.list_jobs(limit=1)] == [c.id]
+    assert [store.queue_position(store.get(j.id)) for j in (a, b, c)] == [None, 1, 2]
+
+    jb = mgr.cancel(b.id)
+    assert jb.state == "cancelled"
+    assert jb.error == "cancelled by a client (DELETE /jobs/{id})"
+    assert store.queue_position(store.get(c.id)) == 1
+    with pytest.raises(ConflictError) as e:
+        mgr.cancel(b.id)
+    assert e.value.code == "job_ended"
+
+    ja = mgr.cancel(a.id)  # running: the build sees cancelled() and stops
+    assert ja.state == "cancelled"
+    assert ja.stage == "features3d: detecting"
+    assert not (tmp_path / ".a.work").exists()
+    wait_for(lambda: store.get(c.id).state == "running")
+    assert started == ["a", "c"]  # b never started
+    assert not upload.exists()  # its upload is gone
+    release.set()
+    wait_for(lambda: store.get(c.id).state == "failed")
+    assert store.counts() == {"cancelled": 2, "failed": 1}
+    assert mgr.stop()
+    store.close()

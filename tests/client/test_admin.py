@@ -154,6 +154,42 @@ def test_wait_polls_until_the_job_succeeded(httpx_mock: HTTPXMock) -> None:
     assert t.sleeps == [2.0, 2.0, 2.0]
 
 
+def test_wait_reports_progress_with_eta_and_queue_position(httpx_mock: HTTPXMock) -> None:
+    """Issue 30 item 3: the client kept neither eta_s nor the queue position, and wait()
+    took no callback."""
+    queued = job_body("queued") | {"queue_position": 2}
+    running = job_body("running", fraction=0.5)
+    running["progress"]["eta_s"] = 42.5
+    for body in (queued, running, job_body("succeeded", fraction=1.0)):
+        httpx_mock.add_response(method="GET", url=JOB_URL, json=body)
+    seen: list[tuple[str, int | None, float | None]] = []
+    with make_client(FakeTime()) as c:
+        c.wait(JOB_ID, poll=1.0, on_progress=lambda j: seen.append(
+            (j.state, j.queue_position, j.progress.eta_s)))
+    assert seen == [("queued", 2, None), ("running", None, 42.5), ("succeeded", None, None)]
+
+
+def test_jobs_are_listed_and_cancelled(httpx_mock: HTTPXMock) -> None:
+    httpx_mock.add_response(method="GET", url=f"{URL}/jobs?limit=100&state=running",
+                            json={"jobs": [job_body("running")]})
+    cancelled = job_body("cancelled", error="cancelled by a client (DELETE /jobs/{id})")
+    httpx_mock.add_response(method="DELETE", url=JOB_URL, json=cancelled)
+    httpx_mock.add_response(method="DELETE", url=JOB_URL, status_code=409,
+                            json=error_body("job_ended", "job has ended (cancelled)"))
+    httpx_mock.add_response(method="GET", url=JOB_URL, json=cancelled)
+    with make_client(FakeTime()) as c:
+        jobs = c.jobs(state="running")
+        assert [j.state for j in jobs] == ["running"]
+        job = c.cancel(jobs[0])
+        assert (job.state, job.done, job.succeeded) == ("cancelled", True, False)
+        with pytest.raises(sc.Conflict) as info:
+            c.cancel(JOB_ID)
+        assert info.value.code == "job_ended"
+        with pytest.raises(sc.JobFailed) as failed:
+            c.wait(JOB_ID)
+        assert failed.value.job.state == "cancelled"
+
+
 def test_wait_raises_job_failed(httpx_mock: HTTPXMock) -> None:
     httpx_mock.add_response(method="GET", url=JOB_URL, json=job_body("running"))
     httpx_mock.add_response(method="GET", url=JOB_URL,
