@@ -105,15 +105,23 @@ def _map_ids_schema(schema: dict[str, Any]) -> None:
                    "items": {"type": "string", "pattern": _OPTIONAL_MAP_ID}})
 
 
+def _intrinsics_schema(schema: dict[str, Any]) -> None:
+    """Form field intrinsics: one of the modes, or an empty string (the default), as a form
+    sends an unset field (FastAPI reads an empty part as absent)."""
+    not_null(schema)
+    schema["enum"] = [*schema["enum"], ""]
+
+
 IntrinsicsForm = Annotated[Literal["exact", "approximate", "unknown"] | None, Form(
-    json_schema_extra=not_null,
+    json_schema_extra=_intrinsics_schema,
     description="how far to trust the intrinsics: 'exact' (used as sent; a focal length the "
                 "matches contradict gives success false and a warning), 'approximate' (the "
                 "focal length and radial k1 are estimated with the pose, regularised towards "
                 "the sent or EXIF focal), 'unknown' (estimated from the matches alone; fx, fy "
                 "are not needed). Default: exact when fx, fy are sent, approximate when they "
-                "come from the EXIF, unknown otherwise. The response's intrinsics give the "
-                "estimate (source 'estimated') and its focal_sigma_px")]
+                "come from the EXIF, unknown otherwise (also for an empty value). The "
+                "response's intrinsics give the estimate (source 'estimated') and its "
+                "focal_sigma_px")]
 MinConfidence = Annotated[float | None, Form(
     ge=0.0, le=1.0, allow_inf_nan=False, json_schema_extra=not_null,
     description="confidence a pose needs to be a success (default: the map's "
