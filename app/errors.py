@@ -121,7 +121,6 @@ ERROR_CODES: dict[str, str] = {
     "conflict": "the request conflicts with the current state (409)",
     "default_map": "the default map is only deleted with force=true (409)",
     "job_in_progress": "the map has a build in progress (409)",
-    "job_ended": "the job has ended: nothing to cancel (409)",
     "cancelled": "a build stopped because its job was cancelled (a job's end, never a "
                  "response)",
     "no_preview": "render=true on a map built without a preview cloud (409)",

@@ -150,6 +150,10 @@ class JobStore:
             ids = [str(r[0]) for r in self._db.execute(sql, (*args, limit)).fetchall()]
         return [self.get(i) for i in ids]
 
+    def delete(self, job_id: str) -> None:
+        with self._lock:
+            self._db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+
     def queue_position(self, job: Job) -> int | None:
         """1 for the queued job that starts next, 2 for the one after, ...; None unless
         ``job`` is queued."""
@@ -304,25 +308,28 @@ class JobManager:
         return job
 
     def cancel(self, job_id: str, wait_s: float = 10.0) -> Job:
-        """Cancel a queued or running job (409 once it has ended): a queued one never starts,
-        a running one's build process is killed (its work dir removed, the map served before
-        stays). Returns the job, cancelled, after at most ``wait_s`` for a running build to
-        stop (still running when a build cannot be stopped: a custom build function)."""
+        """Cancel a queued or running job and remove its record (an ended job's record is
+        removed too): a queued one never starts, a running one's build process is killed
+        (its work dir removed, the map served before stays). Returns the job's last record
+        (state cancelled, or how it had ended), after at most ``wait_s`` for a running build
+        to stop; a build that cannot be stopped (a custom build function) keeps running and
+        its record stays."""
         with self._submit_lock:
             job = self.store.get(job_id)
             event = self._cancel.get(job_id)
-            if job.state not in ACTIVE or event is None:
-                raise ConflictError(f"job {job_id!r} has ended ({job.state}): nothing to cancel",
-                                    code="job_ended", job_id=job_id, state=job.state)
-            event.set()
-            if job.state == "queued":  # the worker skips it when it comes to it
-                self.store.update(job_id, state="cancelled", error=CANCELLED,
-                                  finished_at=time.time())
+            if job.state in ACTIVE and event is not None:
+                event.set()
+                if job.state == "queued":  # the worker skips it when it comes to it
+                    self.store.update(job_id, state="cancelled", error=CANCELLED,
+                                      finished_at=time.time())
         deadline = time.monotonic() + wait_s
         while self.store.get(job_id).state == "running" and time.monotonic() < deadline:
             time.sleep(0.05)
-        log.info("job %s cancelled", job_id)
-        return self.store.get(job_id)
+        job = self.store.get(job_id)
+        if job.state != "running":
+            self.store.delete(job_id)
+            log.info("job %s (%s) removed", job_id, job.state)
+        return job
 
     def _work(self) -> None:
         while (item := self._queue.get()) is not None:

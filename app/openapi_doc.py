@@ -54,7 +54,8 @@ JOB: dict[str, Any] = {
     "id": "0123456789abcdef0123456789abcdef", "map_id": "office", "preset": "fast",
     "source": "upload", "state": "running",
     "progress": {"stage": "matcher", "fraction": 0.42, "eta_s": 95.0},
-    "queue_position": None, "error": None, "map_version": None, "created_at": "2026-12-16T15:00:00.000Z",
+    "queue_position": None, "error": None, "map_version": None,
+    "created_at": "2026-12-16T15:00:00.000Z",
     "started_at": "2026-12-16T15:00:01.250Z", "finished_at": None,
 }
 
@@ -87,9 +88,6 @@ _ERRORS_BY_ROUTE: dict[tuple[str, str, int], dict[str, Any]] = {
                                           "'0123456789abcdef0123456789abcdef'"),
     ("delete", "/jobs/{job_id}", 404): _error("job_not_found", "no job "
                                              "'0123456789abcdef0123456789abcdef'"),
-    ("delete", "/jobs/{job_id}", 409): _error(
-        "job_ended", "job '0123456789abcdef0123456789abcdef' has ended (succeeded): nothing "
-        "to cancel", job_id="0123456789abcdef0123456789abcdef", state="succeeded"),
     ("post", "/localize", 409): _error(
         "no_preview", "map 'demo' was built without a preview cloud, so render=true has "
         "nothing to draw: rebuild the map", map_id="demo"),

@@ -1,5 +1,5 @@
 """Map-building jobs (admin): GET /jobs (list), GET /jobs/{job_id} (state and progress),
-DELETE /jobs/{job_id} (cancel)."""
+DELETE /jobs/{job_id} (cancel and remove)."""
 
 from __future__ import annotations
 
@@ -66,10 +66,10 @@ async def get_job(job_id: JobIdPath, state: State) -> JobInfo:
 
 
 @router.delete("/jobs/{job_id}", response_model=JobInfo,
-               responses=error_responses(401, 403, 404, 409, 422))
+               responses=error_responses(401, 403, 404, 422))
 async def cancel_job(job_id: JobIdPath, state: State) -> JobInfo:
-    """Cancel a queued or running job: a queued one never starts; a running one's build is
-    stopped (its process killed, its work dir removed) and the map served before stays.
-    Answers the job, state cancelled; 409 (code 'job_ended') once it has ended."""
-    job = await anyio.to_thread.run_sync(state.jobs.cancel, job_id)
-    return job_info(job, state.jobs.store)
+    """Cancel a job and remove its record: a queued job never starts; a running one's build
+    is stopped (its process killed, its work dir removed) and the map served before stays;
+    an ended job's record is removed. Answers the job's last record (state cancelled, or how
+    it had ended); GET /jobs/{id} is then 404."""
+    return job_info(await anyio.to_thread.run_sync(state.jobs.cancel, job_id))

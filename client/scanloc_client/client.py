@@ -341,9 +341,9 @@ class Client:
         return [Job.from_json(j) for j in items]
 
     def cancel(self, job_id: str | Job) -> Job:
-        """DELETE /jobs/{id} (admin): cancel a queued or running build; returns the job
-        (state ``cancelled``; the map served before stays). Conflict (code ``job_ended``)
-        once the job has ended."""
+        """DELETE /jobs/{id} (admin): cancel a queued or running build and remove its record
+        (an ended job's record is removed too); returns its last record (state
+        ``cancelled``, or how it had ended; the map served before stays). NotFound after."""
         jid = job_id.id if isinstance(job_id, Job) else job_id
         return Job.from_json(self._object(self._request("DELETE", _path("jobs", jid),
                                                         idempotent=False)))

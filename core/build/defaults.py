@@ -56,3 +56,18 @@ CALIBRATE: dict[str, Any] = {
     "max_false_success": 0.01,  # success threshold: share of wrong poses among successes
     "seed": 0,
 }
+
+
+# core.build.viewcheck: do the training poses agree with the cloud? Checked right after the
+# cloud is loaded, before any expensive stage. Each view's photo is compared with the cloud
+# rendered at its pose (colour normalised cross-correlation at agreement_size pixels; a
+# correct pose scored 0.21-0.9 on the 7-Scenes kitchen, the demo and realistic rooms, a pose
+# of another view or rolled 90 deg -0.3-0.3, median about 0).
+VIEWS: dict[str, Any] = {
+    "check": True,
+    "min_agreement": 0.15,     # a view whose photo agrees less with the cloud is weak
+    "min_coverage": 0.2,       # ... or whose rendering covers less of its image
+    "allow_weak": False,       # True: the map is built without the weak views (map.json lists them)
+    "agreement_size": [40, 30],  # width, height of the comparison, pixels
+    "max_points": 200_000,     # cloud points rendered (a fixed random subset)
+}

@@ -21,7 +21,7 @@ import json
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ import numpy as np
 from core.build.calibrate import calibrate
 from core.build.lift import correct_view_pose, lift_keypoints
 from core.build.presets import build_config
+from core.build.viewcheck import check_views
 from core.errors import ImageDecodeError, InvalidInputError, SceneFormatError
 from core.features import tiles
 from core.features.features2d import extract_2d
@@ -377,6 +378,10 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
         say("loading cloud", 0.0)
         cloud = scene.load_cloud(voxel_size=cfg["cloud"]["voxel_size"],
                                  max_points=int(cfg["cloud"]["max_points"]))
+        views = check_views(cloud, train, cfg["views"]) if cfg["views"]["check"] else None
+        if views is not None and views.weak:  # views.allow_weak: built without them
+            train = [im for im in train if im.file not in set(views.weak)]
+            ctx = replace(ctx, train=train)
         kp_xyz, desc3d, k3 = features3d_stage(ctx, cloud)
     with clock("trainingset"):
         out = trainingset_stage(ctx, cloud.xyz, kp_xyz, desc3d, k3)
@@ -402,6 +407,7 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
                   "n_lifted": len(lifted) if lifted is not None else 0},
         "calibration": calibration.to_dict() if calibration is not None else None,
         "origin": scene.origin.tolist(),  # m; map frame = world - origin (SCENE_FORMAT.md)
+        "views": views.to_dict() if views is not None else None,
     }
     if cal_note:
         meta["calibration_error"] = cal_note

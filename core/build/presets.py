@@ -24,6 +24,7 @@ from core.query import config as query
 
 STAGE_DEFAULTS: dict[str, dict[str, Any]] = {
     "cloud": io.CLOUD,
+    "views": build.VIEWS,
     "features2d": features.FEATURES2D,
     "features3d": features.FEATURES3D,
     "trainingset": matching.TRAININGSET,

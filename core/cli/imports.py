@@ -20,6 +20,26 @@ def console_progress() -> Callable[[str, float], None]:
     return ConsoleProgress()
 
 
+def check_imported(scene: Path) -> dict[str, object] | None:
+    """The view check of a scene just written (core.build.viewcheck, as build-map runs it):
+    SceneFormatError when its poses look inverted or in another frame; a warning on stderr
+    per weak view (build-map refuses them unless --allow-weak-views). Its summary, or None
+    for a scene without training images."""
+    from core.build.defaults import VIEWS
+    from core.build.viewcheck import check_views
+    from core.io.scenes import read_scene
+
+    s = read_scene(scene)
+    train = s.split("train")
+    if not train:
+        return None
+    result = check_views(s.load_cloud(), train, VIEWS | {"allow_weak": True})
+    for f in result.weak:
+        print(f"scanloc: warning: training view {f} does not agree with the cloud at its pose "
+              "(build-map refuses it unless --allow-weak-views)", file=sys.stderr)
+    return result.to_dict()
+
+
 def cmd_import_7scenes(a: argparse.Namespace) -> int:
     """7-Scenes (flat folder or seq-XX sequences), or a 12-Scenes scene folder, detected."""
     from core.datasets.sevenscenes import import_7scenes, parse_slice
@@ -43,6 +63,7 @@ def cmd_import_7scenes(a: argparse.Namespace) -> int:
 
         out["icp_reference"] = add_icp_references(Path(a.scene), Path(a.src),
                                                   progress=console_progress())
+    out["views"] = check_imported(Path(a.scene))
     print(json.dumps(out, default=str))
     return 0
 
@@ -52,7 +73,7 @@ def cmd_import_tum(a: argparse.Namespace) -> int:
 
     rep = import_tum(Path(a.src), Path(a.scene), a.train, a.query, camera=a.camera,
                      voxel_size=a.voxel_size, max_dt=a.max_dt, progress=console_progress())
-    print(json.dumps(rep.__dict__, default=str))
+    print(json.dumps(rep.__dict__ | {"views": check_imported(Path(a.scene))}, default=str))
     return 0
 
 
@@ -60,7 +81,7 @@ def cmd_import_e57(a: argparse.Namespace) -> int:
     from core.datasets.e57images import import_e57
 
     rep = import_e57(Path(a.src), Path(a.scene), a.query, link=a.link, progress=console_progress())
-    print(json.dumps(rep.__dict__, default=str))
+    print(json.dumps(rep.__dict__ | {"views": check_imported(Path(a.scene))}, default=str))
     return 0
 
 
@@ -71,7 +92,7 @@ def cmd_import_colmap(a: argparse.Namespace) -> int:
                         train=a.train, link=a.link, progress=console_progress())
     for w in rep.warnings:
         print(f"scanloc: warning: {w}", file=sys.stderr)
-    print(json.dumps(rep.__dict__, default=str))
+    print(json.dumps(rep.__dict__ | {"views": check_imported(Path(a.scene))}, default=str))
     return 0
 
 
@@ -83,7 +104,7 @@ def cmd_import_12scenes(a: argparse.Namespace) -> int:
     query = parse_slice(a.query) if a.query is not None else None
     rep = import_12scenes(Path(a.src), Path(a.scene), train, query, voxel_size=a.voxel_size,
                           progress=console_progress())
-    print(json.dumps(rep.__dict__, default=str))
+    print(json.dumps(rep.__dict__ | {"views": check_imported(Path(a.scene))}, default=str))
     return 0
 
 

@@ -66,6 +66,9 @@ def cmd_build_map(a: argparse.Namespace) -> int:
     prev = (overrides or {}).get("cloud")
     if cloud and (prev is None or isinstance(prev, dict)):  # else the config check refuses it
         overrides = (overrides or {}) | {"cloud": (prev or {}) | cloud}
+    prev = (overrides or {}).get("views")
+    if a.allow_weak_views and (prev is None or isinstance(prev, dict)):
+        overrides = (overrides or {}) | {"views": (prev or {}) | {"allow_weak": True}}
     from core.parallel import check_jobs, check_scheduler
 
     check_jobs(a.jobs)
@@ -263,6 +266,10 @@ def parser() -> argparse.ArgumentParser:
                    "cloud.voxel_size; default: every point)")
     s.add_argument("--max-points", type=int, help="refuse a (thinned) cloud with more points "
                    "(config cloud.max_points; default 50,000,000)")
+    s.add_argument("--allow-weak-views", action="store_true",
+                   help="build without the training views whose photo does not agree with "
+                   "the cloud at their pose (default: refuse the scene, naming them; config "
+                   "views.allow_weak)")
     s.add_argument("--jobs", type=int, default=1, help="local worker processes for the "
                    "per-image, matcher and calibration tasks (-1: one per core; default 1: "
                    "in this process); the map is the same bit for bit")

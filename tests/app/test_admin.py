@@ -290,8 +290,8 @@ async def test_bad_archives_are_failed_jobs_unpacked_in_the_build_process(
 async def test_jobs_are_listed_and_a_running_build_is_cancelled(models: Path, demo: Demo
                                                                 ) -> None:
     """Issue 30 item 3: GET /jobs lists (newest first, by state), DELETE /jobs/{id} stops a
-    real build: the job is cancelled, its work dir is gone, the old map keeps serving; a
-    second DELETE is a 409, an unknown job a 404 (were: GET /jobs 404, DELETE 405)."""
+    real build: the job is cancelled and its record removed, its work dir is gone, the old
+    map keeps serving (were: GET /jobs 404, DELETE 405)."""
     before = {p.name: p.read_bytes() for p in (models / "demo").iterdir()}
     async with serve(models) as (app, c):
         old_version = app.state.scanloc.registry.get("demo").version
@@ -312,18 +312,40 @@ async def test_jobs_are_listed_and_a_running_build_is_cancelled(models: Path, de
         assert r.status_code == 200, r.text
         assert r.json()["state"] == "cancelled"
         assert r.json()["finished_at"]
-        assert_error(await c.delete(f"/jobs/{job_id}", headers=ADMIN), 409, "job_ended")
-        assert_error(await c.delete(f"/jobs/{'0' * 32}", headers=ADMIN), 404)
+        assert_error(await c.get(f"/jobs/{job_id}", headers=ADMIN), 404, "job_not_found")
+        assert_error(await c.delete(f"/jobs/{job_id}", headers=ADMIN), 404, "job_not_found")
         assert not (models / ".demo.work").exists()
         assert not list(models.glob(".demo.staging-*"))
         assert app.state.scanloc.registry.get("demo").version == old_version
         q = demo.queries[0]
         r = await c.post("/localize", files=image_file(q.data), data=q.form())
         assert r.json()["map_version"] == old_version
-        assert (await c.get("/jobs", headers=ADMIN)).json()["jobs"][0]["state"] == "cancelled"
-        assert 'scanloc_jobs{state="cancelled"} 1.0' in (await c.get("/metrics")).text
+        assert (await c.get("/jobs", headers=ADMIN)).json() == {"jobs": []}
     assert {p.name: p.read_bytes() for p in (models / "demo").iterdir()} == before
     assert not any((models / ".uploads").iterdir())
+
+
+async def test_a_scene_with_inverted_poses_fails_its_job_at_once(models: Path, demo: Demo,
+                                                                 tmp_path: Path) -> None:
+    """Issue 30 item 1: poses written world_from_cam built a useless map (exit 0, 41 training
+    pairs); now the job fails in seconds, naming the convention."""
+    scene = tmp_path / "scenes" / "inverted"
+    shutil.copytree(demo.scene, scene)
+    doc = json.loads((scene / "cameras.json").read_text())
+    for im in doc["images"]:
+        R, t = np.array(im["R"]), np.array(im["t"])
+        im["R"], im["t"] = R.T.tolist(), (-R.T @ t).tolist()
+    (scene / "cameras.json").write_text(json.dumps(doc))
+    async with serve(models, scene_root=tmp_path / "scenes") as (_, c):
+        t0 = time.monotonic()
+        r = await c.post("/maps", headers=ADMIN, json={"map_id": "inv", "scene_path": "inverted"})
+        assert r.status_code == 202, r.text
+        job = await wait_job(c, r.json()["id"], timeout=60)
+        assert time.monotonic() - t0 < 15
+        assert job["state"] == "failed"
+        assert "look inverted" in job["error"], job
+        assert "world_from_cam" in job["error"]
+    assert not (models / "inv").exists()
 
 
 async def test_upload_size_limit(models: Path, demo: Demo) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from app.errors import ConflictError
+from app.errors import ConflictError, JobNotFoundError
 from app.jobs import BuildRequest, JobManager, JobStore
 from app.registry import MapRegistry
 from core.errors import SceneFormatError
@@ -134,8 +134,8 @@ def test_leftover_work_and_staging_dirs_are_removed(tmp_path: Path) -> None:
 
 def test_jobs_are_listed_queued_in_order_and_cancelled(tmp_path: Path) -> None:
     """Issue 30 item 3: list (newest first, by state / map), queue position, cancel of a
-    queued job (never starts) and of a running one (its build stops, its work dir goes),
-    409 once a job has ended."""
+    queued job (never starts) and of a running one (its build stops, its work dir goes);
+    DELETE removes the record (of an ended job too)."""
     release = threading.Event()
     started: list[str] = []
 
@@ -168,9 +168,8 @@ def test_jobs_are_listed_queued_in_order_and_cancelled(tmp_path: Path) -> None:
     assert jb.state == "cancelled"
     assert jb.error == "cancelled by a client (DELETE /jobs/{id})"
     assert store.queue_position(store.get(c.id)) == 1
-    with pytest.raises(ConflictError) as e:
+    with pytest.raises(JobNotFoundError):  # its record is removed
         mgr.cancel(b.id)
-    assert e.value.code == "job_ended"
 
     ja = mgr.cancel(a.id)  # running: the build sees cancelled() and stops
     assert ja.state == "cancelled"
@@ -181,6 +180,8 @@ def test_jobs_are_listed_queued_in_order_and_cancelled(tmp_path: Path) -> None:
     assert not upload.exists()  # its upload is gone
     release.set()
     wait_for(lambda: store.get(c.id).state == "failed")
-    assert store.counts() == {"cancelled": 2, "failed": 1}
+    assert store.counts() == {"failed": 1}
+    assert mgr.cancel(c.id).state == "failed"  # an ended job: its record removed
+    assert store.list_jobs() == []
     assert mgr.stop()
     store.close()

@@ -174,17 +174,16 @@ def test_jobs_are_listed_and_cancelled(httpx_mock: HTTPXMock) -> None:
                             json={"jobs": [job_body("running")]})
     cancelled = job_body("cancelled", error="cancelled by a client (DELETE /jobs/{id})")
     httpx_mock.add_response(method="DELETE", url=JOB_URL, json=cancelled)
-    httpx_mock.add_response(method="DELETE", url=JOB_URL, status_code=409,
-                            json=error_body("job_ended", "job has ended (cancelled)"))
+    httpx_mock.add_response(method="DELETE", url=JOB_URL, status_code=404,
+                            json=error_body("job_not_found", "no such job"))
     httpx_mock.add_response(method="GET", url=JOB_URL, json=cancelled)
     with make_client(FakeTime()) as c:
         jobs = c.jobs(state="running")
         assert [j.state for j in jobs] == ["running"]
         job = c.cancel(jobs[0])
         assert (job.state, job.done, job.succeeded) == ("cancelled", True, False)
-        with pytest.raises(sc.Conflict) as info:
+        with pytest.raises(sc.NotFound):  # the record is removed with the cancel
             c.cancel(JOB_ID)
-        assert info.value.code == "job_ended"
         with pytest.raises(sc.JobFailed) as failed:
             c.wait(JOB_ID)
         assert failed.value.job.state == "cancelled"
