@@ -131,8 +131,10 @@ PriorForm = Annotated[str | None, Form(
     description='pose prior, a JSON object: {"position": [x, y, z], "radius_m": r} (metres, '
                 'map frame) and/or {"rotation_wxyz": [w, x, y, z], "rotation_tolerance_deg": '
                 'd} (cam_from_world) and/or {"gravity_cam": [..], "gravity_world": [..], '
-                '"gravity_tolerance_deg": d}; matches and poses outside it are dropped, and an '
-                'image that contradicts it gets success false (422 for an invalid prior)')]
+                '"gravity_tolerance_deg": d}; or the pose as an answer gives it: '
+                '{"world_from_cam": {"position": [..], "quaternion_xyzw": [..]}, "radius_m": '
+                'r, "rotation_tolerance_deg": d}; matches and poses outside it are dropped, and '
+                'an image that contradicts it gets success false (422 for an invalid prior)')]
 
 
 def parse_prior(text: str | None) -> PosePrior | None:

@@ -24,12 +24,40 @@ from core.geometry import Pose, check_array, matrix_from_quat_wxyz
 
 KEYS = ("position", "radius_m", "rotation_wxyz", "rotation_tolerance_deg", "gravity_cam",
         "gravity_world", "gravity_tolerance_deg")
+# also accepted by from_mapping: the pose in the form every answer gives it
+INPUT_KEYS = (*KEYS, "world_from_cam")
 _LENGTHS = {"position": 3, "rotation_wxyz": 4, "gravity_cam": 3, "gravity_world": 3}
 _MIN_NORM = 1e-12  # shorter quaternions / gravity vectors have no direction
 
 
 def _error(key: str, message: str) -> InvalidInputError:
     return InvalidInputError(f"prior.{key} {message}", field=f"prior.{key}")
+
+
+def _from_world_from_cam(value: object, given: Mapping[str, Any]) -> dict[str, Any]:
+    """``{"position": [x, y, z], "quaternion_xyzw": [x, y, z, w]}`` (either or both; the
+    camera in the map frame, as the answer's ``world_from_cam``) as ``position`` and
+    ``rotation_wxyz`` (cam_from_world: the conjugate quaternion)."""
+    key = "world_from_cam"
+    if not isinstance(value, Mapping) or not value:
+        raise _error(key, 'must be an object {"position": [x, y, z], "quaternion_xyzw": '
+                          "[x, y, z, w]} (either or both), as the answer's world_from_cam")
+    unknown = sorted(str(k) for k in value if k not in ("position", "quaternion_xyzw"))
+    if unknown:
+        raise _error(f"{key}.{unknown[0]}", "is not a key; known: ['position', "
+                                            "'quaternion_xyzw']")
+    out: dict[str, Any] = {}
+    for inner, outer in (("position", "position"), ("quaternion_xyzw", "rotation_wxyz")):
+        if value.get(inner) is None:
+            continue
+        if given.get(outer) is not None:
+            raise _error(key, f"and prior.{outer} name the same thing: give one of them")
+        v = value[inner]
+        n = 3 if inner == "position" else 4
+        if not (isinstance(v, list | tuple) and len(v) == n and all(_is_number(x) for x in v)):
+            raise _error(f"{key}.{inner}", f"must be a list of {n} numbers")
+        out[outer] = list(v) if inner == "position" else [v[3], -v[0], -v[1], -v[2]]
+    return out
 
 
 def _is_number(v: object) -> TypeGuard[float]:
@@ -150,10 +178,13 @@ class PosePrior:
         if not isinstance(d, Mapping):
             raise InvalidInputError(f"prior must be an object with keys {list(KEYS)}, "
                                     f"got {type(d).__name__}", field="prior")
-        unknown = sorted(str(k) for k in d if k not in KEYS)
+        unknown = sorted(str(k) for k in d if k not in INPUT_KEYS)
         if unknown:
-            raise _error(unknown[0], f"is not a prior key; known: {list(KEYS)}")
-        return cls(**{str(k): v for k, v in d.items() if v is not None})
+            raise _error(unknown[0], f"is not a prior key; known: {list(INPUT_KEYS)}")
+        fields = {str(k): v for k, v in d.items() if v is not None}
+        if "world_from_cam" in fields:
+            fields |= _from_world_from_cam(fields.pop("world_from_cam"), fields)
+        return cls(**fields)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict with the keys ``KEYS`` (None for absent values)."""

@@ -44,6 +44,26 @@ async def test_prior_around_the_truth_localizes_and_far_prior_fails(models: Path
         assert bad["confidence"] < bad["success_threshold"]
 
 
+async def test_an_answers_world_from_cam_is_the_next_querys_prior(models: Path,
+                                                                  demo: Demo) -> None:
+    """Issue 30 item 4: the prior takes the pose in the form the answer gives it."""
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        first = (await c.post("/localize", files=image_file(q.data), data=q.form())).json()
+        prior = {"world_from_cam": first["world_from_cam"], "radius_m": 0.3,
+                 "rotation_tolerance_deg": 5}
+        again = (await c.post("/localize", files=image_file(q.data),
+                              data=q.form(prior=json.dumps(prior)))).json()
+        turned = first["world_from_cam"] | {"quaternion_xyzw": [0.0, 0.0, 0.0, 1.0]}
+        wrong = (await c.post("/localize", files=image_file(q.data), data=q.form(
+            prior=json.dumps({"world_from_cam": turned, "radius_m": 0.3,
+                              "rotation_tolerance_deg": 5})))).json()
+    assert first["success"]
+    assert again["success"], again
+    np.testing.assert_allclose(again["camera_center"], first["camera_center"], atol=0.01)
+    assert not wrong["success"]
+
+
 async def test_min_confidence_gates_success(models: Path, demo: Demo) -> None:
     q = demo.queries[0]
     async with serve(models) as (_, c):

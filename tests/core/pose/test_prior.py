@@ -410,3 +410,32 @@ def test_huge_numbers_are_refused_not_overflowed(doc: dict, field: str) -> None:
         PosePrior.from_mapping(doc)
     assert e.value.details["field"] == field
     assert len(e.value.message) < 200
+
+
+def test_a_prior_in_the_answers_world_from_cam_form() -> None:
+    """Issue 30 item 4: the prior took rotation_wxyz cam_from_world only while every answer
+    gives world_from_cam position + quaternion_xyzw; both forms now give the same prior."""
+    rng = np.random.default_rng(3)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.linalg.det(R)
+    pose = Pose(R, np.array([0.3, -1.2, 2.0]))
+    w, x, y, z = quat_wxyz_from_matrix(R.T)  # world_from_cam, as the answer writes it
+    answer = {"position": pose.center.tolist(), "quaternion_xyzw": [x, y, z, w]}
+    p = PosePrior.from_mapping({"world_from_cam": answer, "radius_m": 0.5,
+                                "rotation_tolerance_deg": 5})
+    np.testing.assert_allclose(p.position, pose.center)
+    np.testing.assert_allclose(p.rotation_matrix, R, atol=1e-12)
+    assert p.admits_pose(pose)
+    turned = Pose(R @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), pose.t)
+    assert not p.admits_pose(turned)
+    only_rotation = PosePrior.from_mapping({"world_from_cam": {"quaternion_xyzw": [x, y, z, w]}})
+    assert only_rotation.position is None
+    for bad, field in (({"world_from_cam": [1, 2, 3]}, "prior.world_from_cam"),
+                       ({"world_from_cam": {"pos": [0, 0, 0]}}, "prior.world_from_cam.pos"),
+                       ({"world_from_cam": {"quaternion_xyzw": [0, 0, 1]}},
+                        "prior.world_from_cam.quaternion_xyzw"),
+                       ({"world_from_cam": answer, "position": [0, 0, 0], "radius_m": 1},
+                        "prior.world_from_cam")):
+        with pytest.raises(InvalidInputError) as e:
+            PosePrior.from_mapping(bad)
+        assert e.value.details["field"] == field
