@@ -10,19 +10,34 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from fastapi import FastAPI
 
 from core import __version__
+from core.geometry import Pose
+from core.query.result import pose_fields
 
-_POSE = {
-    "cam_from_world": {"quaternion_wxyz": [0.5, -0.5, 0.5, -0.5],
-                       "rotation": [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]],
-                       "translation": [-1.12, 1.35, 2.43]},
-    "world_from_cam": {"position": [2.43, 1.12, 1.35], "quaternion_xyzw": [0.5, -0.5, 0.5, 0.5]},
-    "camera_center": [2.43, 1.12, 1.35],
-    "arkit_world_from_camera": [[0.0, 0.0, 1.0, 2.43], [1.0, 0.0, 0.0, 1.12],
-                                [0.0, 1.0, 0.0, 1.35], [0.0, 0.0, 0.0, 1.0]],
-}
+
+def _rounded(v: Any) -> Any:
+    if isinstance(v, float):
+        return round(v, 6) + 0.0  # no -0.0
+    if isinstance(v, dict):
+        return {k: _rounded(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_rounded(x) for x in v]
+    return v
+
+
+def _pose_example() -> dict[str, Any]:
+    """The pose fields as the service writes them (core.query.result.pose_fields) for a camera
+    at (2.43, 1.12, 1.35) m looking along the map's -x axis, z up (issue 30: a hand-written
+    quaternion encoded R^T and contradicted its matrix)."""
+    R = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]])
+    center = np.array([2.43, 1.12, 1.35])
+    return dict(_rounded(pose_fields(Pose(R, -R @ center))))
+
+
+_POSE = _pose_example()
 LOCALIZED: dict[str, Any] = {
     "map_id": "demo", "map_version": "20261216T142108Z-db9189", "success": True, **_POSE,
     "num_keypoints": 2000, "num_scored_pairs": 6004, "num_matches": 641, "num_inliers": 603,

@@ -45,6 +45,7 @@ from .models import (
     MapInfo,
     MapList,
     Timings,
+    UsedIntrinsics,
     WorldFromCam,
 )
 
@@ -75,6 +76,7 @@ __all__ = [
     "Timeout",
     "Timings",
     "Unauthorized",
+    "UsedIntrinsics",
     "WaitTimeout",
     "WorldFromCam",
     "__version__",

@@ -132,6 +132,35 @@ class MapAttempt:
 
 
 @dataclass(frozen=True)
+class UsedIntrinsics:
+    """The intrinsics a photo was localized with (Localization.intrinsics), pixels of the
+    displayed image. source: "request", "exif_35mm", "exif_focal_plane" or "estimated" (with
+    the pose: intrinsics approximate or unknown); dist: OpenCV k1, k2, p1, p2[, k3] (the
+    request's or the estimated k1); focal_sigma_px: 1-sigma of an estimated focal length;
+    mode: how far the request trusted them; given: what the request came with (when the
+    intrinsics were estimated)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    source: str
+    dist: tuple[float, ...] | None = None
+    focal_sigma_px: float | None = None
+    mode: str | None = None
+    given: UsedIntrinsics | None = None
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> UsedIntrinsics:
+        dist, given = d.get("dist"), d.get("given")
+        return cls(fx=float(d["fx"]), fy=float(d["fy"]), cx=float(d["cx"]), cy=float(d["cy"]),
+                   source=str(d.get("source")),
+                   dist=None if dist is None else tuple(float(x) for x in dist),
+                   focal_sigma_px=_opt_float(d.get("focal_sigma_px")), mode=d.get("mode"),
+                   given=None if given is None else cls.from_json(given))
+
+
+@dataclass(frozen=True)
 class Localization:
     """The answer of POST /localize. ``success`` false is an answer, not an error: the pose
     fields are then None and ``reason`` says why (``confidence`` and ``num_inliers`` are still
@@ -141,7 +170,9 @@ class Localization:
     row-major 4x4, ARKit/ARCore camera axes, metres (ARKit's simd_float4x4 is its transpose);
     confidence: probability that the pose is within 0.10 m and 5 deg of the truth;
     success_threshold: the confidence a pose needed; position_sigma_m (metres) and
-    rotation_sigma_deg (degrees): estimated RMS errors; timings_ms: server stage timings."""
+    rotation_sigma_deg (degrees): estimated RMS errors; timings_ms: server stage timings;
+    intrinsics: the ones used (estimated with the pose for approximate / unknown requests);
+    warnings: why a found pose is not trusted (e.g. intrinsics the matches contradict)."""
 
     success: bool
     map_id: str
@@ -163,6 +194,8 @@ class Localization:
     reason: str | None
     timings_ms: Timings
     attempts: tuple[MapAttempt, ...] = ()
+    intrinsics: UsedIntrinsics | None = None
+    warnings: tuple[str, ...] = ()
     render_png: bytes | None = field(default=None, repr=False)  # with render=True: a PNG
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
@@ -193,6 +226,9 @@ class Localization:
                 refined=bool(d.get("refined", False)), reason=d.get("reason"),
                 timings_ms=Timings.from_json(d.get("timings_ms")),
                 attempts=tuple(MapAttempt.from_json(a) for a in d.get("attempts") or ()),
+                intrinsics=(None if d.get("intrinsics") is None else
+                            UsedIntrinsics.from_json(d["intrinsics"])),
+                warnings=tuple(str(w) for w in d.get("warnings") or ()),
                 render_png=(None if d.get("render_png") is None else
                             base64.b64decode(d["render_png"], validate=True)),
                 raw=dict(d))

@@ -85,15 +85,7 @@ class LocalizationResult:
         p = self.cam_from_world
         if p is not None and not (np.all(np.isfinite(p.R)) and np.all(np.isfinite(p.t))):
             p = None  # never NaN in JSON
-        pose: dict[str, Any] = {"cam_from_world": None, "world_from_cam": None,
-                                "camera_center": None, "arkit_world_from_camera": None}
-        if p is not None:
-            position, quat_xyzw = world_from_cam(p)
-            pose = {"cam_from_world": {"quaternion_wxyz": p.quat_wxyz.tolist(),
-                                       "rotation": p.R.tolist(), "translation": p.t.tolist()},
-                    "world_from_cam": {"position": position, "quaternion_xyzw": quat_xyzw},
-                    "camera_center": position,
-                    "arkit_world_from_camera": arkit_world_from_camera(p).tolist()}
+        pose = pose_fields(p)
         lost = self.success and p is None
         conf = self.confidence if math.isfinite(self.confidence) else 0.0
         est = self.camera_estimate
@@ -116,3 +108,18 @@ class LocalizationResult:
 
 def _finite(v: float | None) -> float | None:
     return v if v is not None and math.isfinite(v) else None
+
+
+def pose_fields(p: Pose | None) -> dict[str, Any]:
+    """An answer's pose fields of ``cam_from_world`` ``p`` (all None without a pose):
+    ``cam_from_world`` (quaternion_wxyz, rotation, translation), ``world_from_cam``
+    (position, quaternion_xyzw), ``camera_center`` and ``arkit_world_from_camera``."""
+    if p is None:
+        return {"cam_from_world": None, "world_from_cam": None, "camera_center": None,
+                "arkit_world_from_camera": None}
+    position, quat_xyzw = world_from_cam(p)
+    return {"cam_from_world": {"quaternion_wxyz": p.quat_wxyz.tolist(),
+                               "rotation": p.R.tolist(), "translation": p.t.tolist()},
+            "world_from_cam": {"position": position, "quaternion_xyzw": quat_xyzw},
+            "camera_center": position,
+            "arkit_world_from_camera": arkit_world_from_camera(p).tolist()}

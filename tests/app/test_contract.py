@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema_rs
+import numpy as np
 import pytest
 
 from app.errors import ERROR_CODES
@@ -273,3 +274,23 @@ def test_example_error_codes_are_declared_codes(doc: dict[str, Any]) -> None:
                 ex = resp.get("content", {}).get("application/json", {}).get("example")
                 if int(code) >= 400 and ex is not None:
                     assert ex["error"]["code"] in ERROR_CODES, (code, ex)
+
+
+def test_the_examples_pose_quaternions_are_its_matrix(doc: dict[str, Any]) -> None:
+    """Issue 30 item 5: the 200 example's quaternion encoded R^T and contradicted its own
+    matrix. Each quaternion, the ARKit matrix and the position agree with the rotation."""
+    from core.geometry import matrix_from_quat_wxyz
+
+    ex = doc["paths"]["/localize"]["post"]["responses"]["200"]["content"][
+        "application/json"]["example"]
+    R = np.array(ex["cam_from_world"]["rotation"])
+    t = np.array(ex["cam_from_world"]["translation"])
+    np.testing.assert_allclose(matrix_from_quat_wxyz(np.array(
+        ex["cam_from_world"]["quaternion_wxyz"])), R, atol=1e-9)
+    x, y, z, w = ex["world_from_cam"]["quaternion_xyzw"]
+    np.testing.assert_allclose(matrix_from_quat_wxyz(np.array([w, x, y, z])), R.T, atol=1e-9)
+    np.testing.assert_allclose(ex["world_from_cam"]["position"], -R.T @ t, atol=1e-9)
+    np.testing.assert_allclose(ex["camera_center"], -R.T @ t, atol=1e-9)
+    arkit = np.array(ex["arkit_world_from_camera"])
+    np.testing.assert_allclose(arkit[:3, 3], -R.T @ t, atol=1e-9)
+    np.testing.assert_allclose(arkit[:3, :3] @ np.diag([1.0, -1.0, -1.0]), R.T, atol=1e-9)

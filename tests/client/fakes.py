@@ -72,18 +72,24 @@ def localize_body(success: bool = True) -> dict[str, Any]:
             "position_sigma_m": None, "rotation_sigma_deg": None, "refined": False,
             "reason": "confidence 0.02 below the success threshold 0.727"}
     return common | {
-        "cam_from_world": {"quaternion_wxyz": [0.5, -0.5, 0.5, -0.5],
+        "cam_from_world": {"quaternion_wxyz": [0.5, 0.5, 0.5, -0.5],
                            "rotation": [[0.0, 1.0, 0.0], [0.0, 0.0, -1.0], [-1.0, 0.0, 0.0]],
                            "translation": [-1.12, 1.35, 2.43]},
         "world_from_cam": {"position": [2.43, 1.12, 1.35],
-                           "quaternion_xyzw": [0.5, -0.5, 0.5, 0.5]},
+                           "quaternion_xyzw": [-0.5, -0.5, 0.5, 0.5]},
         "camera_center": [2.43, 1.12, 1.35],
         "arkit_world_from_camera": [[0.0, 0.0, 1.0, 2.43], [1.0, 0.0, 0.0, 1.12],
                                     [0.0, 1.0, 0.0, 1.35], [0.0, 0.0, 0.0, 1.0]],
         "num_matches": 641, "num_inliers": 603, "confidence": 0.999,
         "confidence_model": "calibrated", "success_threshold": 0.727,
         "position_sigma_m": 0.0021, "rotation_sigma_deg": 0.035, "refined": True,
-        "reason": None, "a_future_field": [1, 2]}
+        "reason": None, "warnings": [],
+        "intrinsics": {"fx": 531.2, "fy": 531.2, "cx": 319.5, "cy": 239.5, "source": "estimated",
+                       "dist": [-0.05, 0.0, 0.0, 0.0], "focal_sigma_px": 2.1,
+                       "mode": "approximate",
+                       "given": {"fx": 525.0, "fy": 525.0, "cx": 319.5, "cy": 239.5,
+                                 "source": "request", "dist": None}},
+        "a_future_field": [1, 2]}
 
 
 def job_body(state: str = "queued", error: str | None = None, fraction: float = 0.0,

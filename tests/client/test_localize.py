@@ -57,11 +57,11 @@ def test_localize_parses_every_field_and_sends_the_form(httpx_mock: HTTPXMock) -
     assert loc.map_version == "20261216T142108Z-db9189"
     assert loc.cam_from_world is not None
     assert loc.world_from_cam is not None
-    assert loc.cam_from_world.quaternion_wxyz == (0.5, -0.5, 0.5, -0.5)
+    assert loc.cam_from_world.quaternion_wxyz == (0.5, 0.5, 0.5, -0.5)
     assert loc.cam_from_world.rotation[1] == (0.0, 0.0, -1.0)
     assert loc.cam_from_world.translation == (-1.12, 1.35, 2.43)
     assert loc.world_from_cam.position == (2.43, 1.12, 1.35)
-    assert loc.world_from_cam.quaternion_xyzw == (0.5, -0.5, 0.5, 0.5)
+    assert loc.world_from_cam.quaternion_xyzw == (-0.5, -0.5, 0.5, 0.5)
     assert loc.camera_center == (2.43, 1.12, 1.35)
     assert loc.arkit_world_from_camera is not None
     assert loc.arkit_world_from_camera[3] == (0.0, 0.0, 0.0, 1.0)
@@ -77,6 +77,14 @@ def test_localize_parses_every_field_and_sends_the_form(httpx_mock: HTTPXMock) -
     assert loc.timings_ms.total == 246.0
     assert loc.timings_ms.matcher == 61.3
     assert loc.raw["a_future_field"] == [1, 2]  # fields the client does not know yet
+    # issue 30 item 5: the intrinsics used (and the warnings) were only in .raw
+    assert loc.intrinsics is not None
+    assert (loc.intrinsics.fx, loc.intrinsics.source, loc.intrinsics.mode) == (
+        531.2, "estimated", "approximate")
+    assert loc.intrinsics.dist == (-0.05, 0.0, 0.0, 0.0)
+    assert loc.intrinsics.focal_sigma_px == 2.1
+    assert loc.intrinsics.given == sc.UsedIntrinsics(525.0, 525.0, 319.5, 239.5, "request")
+    assert loc.warnings == ()
     with pytest.raises(AttributeError):
         loc.success = False  # type: ignore[misc]  # frozen
 

@@ -423,6 +423,8 @@ def test_a_prior_in_the_answers_world_from_cam_form() -> None:
     answer = {"position": pose.center.tolist(), "quaternion_xyzw": [x, y, z, w]}
     p = PosePrior.from_mapping({"world_from_cam": answer, "radius_m": 0.5,
                                 "rotation_tolerance_deg": 5})
+    assert p.position is not None
+    assert p.rotation_matrix is not None
     np.testing.assert_allclose(p.position, pose.center)
     np.testing.assert_allclose(p.rotation_matrix, R, atol=1e-12)
     assert p.admits_pose(pose)
