@@ -49,6 +49,14 @@ def _pct(values: np.ndarray, q: float) -> float:
     return float(observed_percentile(values, q)) if len(values) else math.nan
 
 
+def _median(values: np.ndarray) -> float:
+    """The median, inf when half the values or more are inf (unlocalized queries): with 14 of
+    28 queries lost the observed P50 is the worst localized one, not a median of the run."""
+    if len(values) and 2 * int(np.sum(~np.isfinite(values))) >= len(values):
+        return math.inf
+    return _pct(values, 50)
+
+
 def summarize(pos: Sequence[float], rot: Sequence[float], latencies_ms: Sequence[float],
               localized: Sequence[bool]) -> dict[str, Any]:
     """Paper-style summary: medians, P25/P50/P75/P90, fractions within thresholds."""
@@ -57,10 +65,12 @@ def summarize(pos: Sequence[float], rot: Sequence[float], latencies_ms: Sequence
     out: dict[str, Any] = {
         "queries": len(p),
         "localized_fraction": float(np.mean(localized)) if len(p) else 0.0,
-        "median_position_m": _pct(p, 50), "median_rotation_deg": _pct(r, 50),
+        "median_position_m": _median(p), "median_rotation_deg": _median(r),
         "position_m": {f"p{q}": _pct(p, q) for q in (25, 50, 75, 90)},
         "rotation_deg": {f"p{q}": _pct(r, q) for q in (25, 50, 75, 90)},
     }
+    out["position_m"]["p50"] = out["median_position_m"]
+    out["rotation_deg"]["p50"] = out["median_rotation_deg"]
     for name, dp, dr in THRESHOLDS:
         out[name] = float(np.mean((p <= dp) & (r <= dr))) if len(p) else 0.0
     out["latency_ms_p50"] = float(np.percentile(lat, 50)) if len(lat) else math.nan
@@ -73,19 +83,21 @@ def format_table(summary: dict[str, Any]) -> str:
     def fm(v: float, unit: str) -> str:
         return "inf" if not math.isfinite(v) else (f"{v:.4f} m" if unit == "m" else f"{v:.4f} deg")
 
-    lines = ["error            median       P25          P50          P75          P90"]
+    lines = ["error            median (P50) P25          P75          P90"]
     for key, unit, label in (("position_m", "m", "position"), ("rotation_deg", "d", "rotation")):
         d = summary[key]
         row = [fm(summary[f"median_{key}"], unit)]
-        row += [fm(d[f"p{q}"], unit) for q in (25, 50, 75, 90)]
+        row += [fm(d[f"p{q}"], unit) for q in (25, 75, 90)]
         lines.append(f"{label:<16} " + " ".join(f"{c:<12}" for c in row))
+    p50, p95 = summary["latency_ms_p50"], summary["latency_ms_p95"]
+    latency = (f"latency p50 {p50:.0f} ms p95 {p95:.0f} ms" if math.isfinite(p50)
+               else "latency not measured (poses read from a file)")
     lines.append(
-        f"queries {summary['queries']}, localized {summary['localized_fraction']:.1%}, "
+        f"queries {summary['queries']}, localized {summary['localized_fraction']:.1%} "
+        "(unlocalized ones count as inf errors), "
         f"(5cm,5deg) {summary['within_5cm_5deg']:.1%}, "
         f"(10cm,5deg) {summary['within_10cm_5deg']:.1%}, "
-        f"(25cm,2deg) {summary['within_25cm_2deg']:.1%}, "
-        f"latency p50 {summary['latency_ms_p50']:.0f} ms p95 {summary['latency_ms_p95']:.0f} ms"
-    )
+        f"(25cm,2deg) {summary['within_25cm_2deg']:.1%}, {latency}")
     return "\n".join(lines)
 
 

@@ -164,13 +164,16 @@ def cmd_visualize(a: argparse.Namespace) -> int:
 
 def cmd_localize_batch(a: argparse.Namespace) -> int:
     from core.map.mapio import load_map
+    from core.pose.prior import PosePrior
     from core.query.batch import localize_batch, read_query_list, write_poses
 
-    # before loading the map: list errors come at once
-    queries = read_query_list(a.queries, bare=a.intrinsics == "unknown")
+    # before loading the map: list and prior errors come at once
+    queries = read_query_list(a.queries, bare=a.intrinsics == "unknown", image_dir=a.image_dir)
+    doc = _json_object(a.prior, "--prior", '{"position": [0, 0, 1.5], "radius_m": 1}')
+    prior = PosePrior.from_mapping(doc) if doc is not None else None
     m = load_map(a.map_dir)
     results = list(localize_batch(m, queries, progress=console_progress(),
-                                  intrinsics=a.intrinsics))
+                                  intrinsics=a.intrinsics, prior=prior))
     doc = write_poses(a.out, results)
     print(f"localized {doc['localized']} of {len(queries)} photos: {a.out} (details in "
           f"{a.out}.json)", file=sys.stderr)
@@ -304,10 +307,16 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(fn=cmd_visualize)
     s = sub.add_parser("localize-batch", help="localize many photos; writes an hloc pose file")
     s.add_argument("map_dir")
-    s.add_argument("queries", help="a list file of lines 'image fx fy cx cy' (paths relative "
-                   "to the list), or a scene dir (its query split)")
+    s.add_argument("queries", help="a list file of lines 'image fx fy cx cy' or hloc's "
+                   "'image MODEL width height params' (queries_with_intrinsics.txt; COLMAP "
+                   "models SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV), paths "
+                   "relative to the list (or --image-dir); or a scene dir (its query split)")
     s.add_argument("--out", required=True, help="pose file: 'name qw qx qy qz tx ty tz' per "
                    "localized photo (cam_from_world); OUT.json gets every photo's details")
+    s.add_argument("--image-dir", help="folder of the list's relative image names (hloc: the "
+                   "query images' folder; default: the list's folder)")
+    s.add_argument("--prior", help="one pose prior for every photo, JSON as POST /localize's "
+                   "(e.g. '{\"position\": [0, 0, 1.5], \"radius_m\": 3}')")
     _intrinsics_argument(s)
     s.set_defaults(fn=cmd_localize_batch)
     s = sub.add_parser("evaluate", help="localize a split (or score a pose file) and print the "

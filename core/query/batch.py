@@ -1,10 +1,13 @@
 """Batch localization: many photos against one map, poses written in hloc's format.
 
 Query list (``read_query_list``): a text file, one photo per line, ``image fx fy cx cy``
-(image path relative to the list's directory, or absolute; pixels; ``#`` comments and blank
-lines skipped), or a scene directory, whose ``query`` split (with its intrinsics) is used.
-With intrinsics "unknown" a line may hold the image alone (its focal length is estimated
-with the pose, core.query.localize).
+(image path relative to the list's directory or ``image_dir``, or absolute; pixels; ``#``
+comments and blank lines skipped), or hloc's ``queries_with_intrinsics.txt`` line, ``image
+MODEL width height params...`` with a COLMAP camera model (SIMPLE_PINHOLE, PINHOLE,
+SIMPLE_RADIAL, RADIAL, OPENCV; COLMAP's half-pixel principal point is moved to OpenCV's, the
+radial / tangential coefficients become the photo's distortion); or a scene directory,
+whose ``query`` split (with its intrinsics) is used. With intrinsics "unknown" a line may
+hold the image alone (its focal length is estimated with the pose, core.query.localize).
 
 Pose file (``write_poses`` / ``read_poses``): hloc's localization output, one localized photo
 per line, ``name qw qx qy qz tx ty tz`` with the ``cam_from_world`` rotation quaternion (w
@@ -28,6 +31,7 @@ from core.errors import InvalidInputError, SceneFormatError
 from core.geometry import Camera, Pose, matrix_from_quat_wxyz
 from core.io.scenes import load_image, read_scene
 from core.map.mapio import Map
+from core.pose.prior import PosePrior
 from core.query.intrinsics import Mode, resolve_query_camera
 from core.query.localize import LocalizationResult, localize_image
 
@@ -46,6 +50,37 @@ class Query:
     cy: float
     width: int = 0
     height: int = 0
+    dist: tuple[float, ...] | None = None  # OpenCV k1 k2 p1 p2 [k3] of the lens
+
+
+# COLMAP camera models of a query list line (``image MODEL width height params``)
+LIST_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+def _colmap_query(name: str, path: Path, parts: list[str], where: str) -> Query:
+    """A query of an hloc / COLMAP line ``MODEL width height params`` (``parts``)."""
+    from core.datasets.colmap_model import MODELS, ColmapCamera
+
+    model = parts[0].upper()
+    if model not in LIST_MODELS:
+        known = "" if model in MODELS else " (not a COLMAP camera model)"
+        raise InvalidInputError(f"{where}: camera model {parts[0]!r}{known} is not one a query "
+                                f"list takes: {', '.join(LIST_MODELS)}")
+    n = MODELS[model][1]
+    if len(parts) != 3 + n:
+        raise InvalidInputError(f"{where}: {model} takes 'width height' and {n} parameters, "
+                                f"got {len(parts) - 1} values")
+    w, h = (_number(v, where) for v in parts[1:3])
+    if not (w.is_integer() and h.is_integer() and w > 0 and h > 0):
+        raise InvalidInputError(f"{where}: width and height must be positive integers")
+    cam = ColmapCamera(0, model, int(w), int(h), tuple(_number(v, where) for v in parts[3:]))
+    K = cam.K
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InvalidInputError(f"{where}: focal lengths must be positive")
+    kind, coeffs = cam.distortion
+    dist = None if kind == "none" else tuple(float(c) for c in coeffs[:5])
+    return Query(name, path, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                 int(w), int(h), dist)
 
 
 def _number(text: str, where: str) -> float:
@@ -58,9 +93,11 @@ def _number(text: str, where: str) -> float:
     return v
 
 
-def read_query_list(source: str | Path, bare: bool = False) -> list[Query]:
+def read_query_list(source: str | Path, bare: bool = False,
+                    image_dir: str | Path | None = None) -> list[Query]:
     """The photos of a query list file or of a scene directory's query split (module
-    docstring); ``bare``: lines of the image alone are allowed (intrinsics unknown).
+    docstring); ``bare``: lines of the image alone are allowed (intrinsics unknown);
+    ``image_dir``: where relative image names are (default: the list's directory).
     InvalidInputError naming the line for a malformed list."""
     src = Path(source)
     if src.is_dir():
@@ -77,12 +114,17 @@ def read_query_list(source: str | Path, bare: bool = False) -> list[Query]:
             continue
         parts = text.split()
         where = f"{src.name} line {n}"
-        path = Path(parts[0]) if Path(parts[0]).is_absolute() else src.parent / parts[0]
+        base = Path(image_dir) if image_dir is not None else src.parent
+        path = Path(parts[0]) if Path(parts[0]).is_absolute() else base / parts[0]
         if len(parts) == 1 and bare:
             out.append(Query(parts[0], path, 0.0, 0.0, 0.0, 0.0))
             continue
+        if len(parts) > 1 and parts[1][:1].isalpha():
+            out.append(_colmap_query(parts[0], path, parts[1:], where))
+            continue
         if len(parts) != 5:
-            raise InvalidInputError(f"{where}: expected 'image fx fy cx cy'"
+            raise InvalidInputError(f"{where}: expected 'image fx fy cx cy' or 'image MODEL "
+                                    "width height params'"
                                     + (" or 'image'" if bare else " (or 'image' alone with "
                                        "--intrinsics unknown)") + f", got {len(parts)} fields")
         fx, fy, cx, cy = (_number(p, where) for p in parts[1:])
@@ -96,12 +138,12 @@ def read_query_list(source: str | Path, bare: bool = False) -> list[Query]:
 
 def localize_batch(m: Map, queries: list[Query], overrides: dict[str, Any] | None = None,
                    progress: Callable[[str, float], None] | None = None,
-                   intrinsics: Mode | None = None
+                   intrinsics: Mode | None = None, prior: PosePrior | None = None
                    ) -> Iterator[tuple[Query, LocalizationResult | None, str | None]]:
     """Localize every photo; yields (query, result, error). A photo that cannot be read, or
     whose intrinsics do not fit it, yields (query, None, why) and the batch goes on.
     ``intrinsics``: the mode of core.query.localize (None: exact for the photos with intrinsics,
-    unknown for those without)."""
+    unknown for those without); ``prior``: one pose prior for every photo."""
     from core.errors import ScanlocError
 
     for i, q in enumerate(queries):
@@ -118,7 +160,9 @@ def localize_batch(m: Map, queries: list[Query], overrides: dict[str, Any] | Non
             else:
                 intr, mode = resolve_query_camera(w, h, mode=intrinsics or "unknown")
                 cam = intr.camera
-            yield q, localize_image(m, img, cam, overrides, intrinsics=mode), None
+            dist = None if q.dist is None else np.array(q.dist)
+            yield q, localize_image(m, img, cam, overrides, prior, distortion=dist,
+                                    intrinsics=mode), None
         except (ScanlocError, SceneFormatError) as e:
             yield q, None, e.message
 

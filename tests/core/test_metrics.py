@@ -6,6 +6,7 @@ import pytest
 from core.geometry import Pose, matrix_from_quat_wxyz, project_to_so3, quat_wxyz_from_matrix
 from core.metrics import (
     expected_calibration_error,
+    format_table,
     pose_errors,
     reliability,
     rotation_error_deg,
@@ -113,3 +114,20 @@ def test_wilson_upper_by_hand():
     assert wilson_upper(0, 1000) < wilson_upper(0, 100) < wilson_upper(1, 100)
     with pytest.raises(ValueError, match="k <= n"):
         wilson_upper(3, 2)
+
+
+def test_the_median_is_inf_once_half_the_queries_failed_and_the_table_is_honest():
+    """Issue 30 item 6: evaluate showed a finite median with half the queries lost, median and
+    P50 as two columns, and 'latency p50 nan ms' for a pose file."""
+    half = summarize([0.01, 0.02, math.inf, math.inf], [0.1, 0.2, math.inf, math.inf], [],
+                     [True, True, False, False])
+    assert half["median_position_m"] == math.inf
+    assert half["position_m"]["p50"] == math.inf
+    fewer = summarize([0.01, 0.02, 0.03, math.inf], [0.1, 0.2, 0.3, math.inf], [5.0] * 4,
+                      [True, True, True, False])
+    assert math.isclose(fewer["median_position_m"], 0.02)
+    table = format_table(half)
+    assert table.splitlines()[0].split() == ["error", "median", "(P50)", "P25", "P75", "P90"]
+    assert "nan" not in table
+    assert "latency not measured" in table
+    assert "latency p50 5 ms" in format_table(fewer)

@@ -23,6 +23,31 @@ def test_query_list_lines_comments_and_paths(tmp_path: Path) -> None:
     assert b.path == Path("/abs/b.png")
 
 
+def test_hlocs_queries_with_intrinsics_lines(tmp_path: Path) -> None:
+    """Issue 30 item 6: localize-batch refused hloc's queries_with_intrinsics.txt. COLMAP's
+    half-pixel principal point becomes OpenCV's; radial terms the photo's distortion."""
+    (tmp_path / "q.txt").write_text(
+        "query/a.jpg SIMPLE_RADIAL 640 480 525 320 240 -0.05\n"
+        "query/b.jpg PINHOLE 640 480 520 521 320.5 240.5\n"
+        "query/c.jpg OPENCV 640 480 500 501 320 240 -0.1 0.01 0.001 -0.002\n"
+        "query/d.jpg SIMPLE_PINHOLE 1920 1440 1500 960 720\n")
+    a, b, c, d = read_query_list(tmp_path / "q.txt", image_dir=tmp_path / "imgs")
+    assert (a.fx, a.fy, a.cx, a.cy, a.width, a.height) == (525, 525, 319.5, 239.5, 640, 480)
+    assert a.dist == (-0.05, 0.0, 0.0, 0.0)
+    assert a.path == tmp_path / "imgs" / "query/a.jpg"
+    assert (b.fx, b.fy, b.cx, b.cy, b.dist) == (520, 521, 320, 240, None)
+    assert c.dist == (-0.1, 0.01, 0.001, -0.002)
+    assert (d.width, d.height, d.cx) == (1920, 1440, 959.5)
+    for line, says in (("x.jpg OPENCV_FISHEYE 640 480 500 500 320 240 0 0 0 0", "OPENCV_FISHEYE"),
+                       ("x.jpg PINHOLE 640 480 500 500 320", "takes 'width height' and 4"),
+                       ("x.jpg WIDE 640 480 500", "not a COLMAP camera model"),
+                       ("x.jpg PINHOLE 640.5 480 500 500 320 240", "positive integers")):
+        (tmp_path / "bad.txt").write_text(line + "\n")
+        with pytest.raises(InvalidInputError, match="line 1") as e:
+            read_query_list(tmp_path / "bad.txt")
+        assert says in e.value.message
+
+
 @pytest.mark.parametrize(("line", "says"), [
     ("a.jpg 500 500 320", "expected 'image fx fy cx cy'"),
     ("a.jpg 500 x 320 240", "'x' is not a number"),

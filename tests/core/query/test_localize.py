@@ -1,5 +1,6 @@
 """End to end on a small synthetic scene: build a map, localize the held-out queries."""
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -345,3 +346,28 @@ def test_localize_batch_pose_file_scores_like_evaluate(small_map, tmp_path):
     assert scored["localized_fraction"] == direct["localized_fraction"] == 1.0
     assert scored["median_position_m"] == pytest.approx(direct["median_position_m"], abs=1e-9)
     assert main(["evaluate", str(out), str(scene)]) == 0
+
+
+def test_localize_batch_takes_hlocs_list_and_a_prior(small_map, tmp_path, capsys):
+    """Issue 30 item 6: an hloc queries_with_intrinsics.txt (COLMAP's half-pixel principal
+    point) with --image-dir, and --prior for the whole batch."""
+    from core.cli.main import main
+
+    scene, map_dir = small_map
+    ims = read_scene(scene).split("query")
+    lst = tmp_path / "queries_with_intrinsics.txt"
+    lst.write_text("".join(
+        f"{im.file} PINHOLE {im.camera.width} {im.camera.height} {im.camera.fx} "
+        f"{im.camera.fy} {im.camera.cx + 0.5} {im.camera.cy + 0.5}\n" for im in ims))
+    out = tmp_path / "poses.txt"
+    assert main(["localize-batch", str(map_dir), str(lst), "--image-dir", str(scene),
+                 "--out", str(out)]) == 0
+    assert len(out.read_text().splitlines()) == len(ims)
+    far = {"position": (ims[0].cam_from_world.center + np.array([50.0, 0, 0])).tolist(),
+           "radius_m": 1}
+    assert main(["localize-batch", str(map_dir), str(lst), "--image-dir", str(scene),
+                 "--out", str(tmp_path / "far.txt"), "--prior", json.dumps(far)]) == 0
+    assert (tmp_path / "far.txt").read_text() == ""
+    assert main(["localize-batch", str(map_dir), str(lst), "--out", str(tmp_path / "x.txt"),
+                 "--prior", "{bad"]) == 2
+    assert "--prior" in capsys.readouterr().err
