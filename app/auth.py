@@ -43,3 +43,16 @@ def require_admin(state: Annotated[AppState, Depends(get_state)],
         raise UnauthorizedError("missing X-API-Key header", headers={"WWW-Authenticate": "ApiKey"})
     if not hmac.compare_digest(key.encode(), expected.get_secret_value().encode()):
         raise ForbiddenError("wrong API key")
+
+
+def require_client(state: Annotated[AppState, Depends(get_state)],
+                   key: Annotated[str | None, Depends(api_key_header)]) -> str | None:
+    """POST /localize's gate: the client's name (None when client keys are off), its rate
+    spent; 401 / 403 / 429 otherwise (app.clients)."""
+    client = state.clients.client(key)
+    state.clients.spend(client)
+    return client
+
+
+# OpenAPI security of /localize: open, or a client key where SCANLOC_CLIENT_KEYS is set
+OPTIONAL_CLIENT: dict[str, Any] = {"security": [{}, {"APIKeyHeader": []}]}

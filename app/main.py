@@ -24,6 +24,7 @@ from starlette.types import Scope
 
 from app import openapi_doc
 from app.bodyguard import BodyPace, BodyPaceMiddleware, BufferedBodyMiddleware
+from app.clients import ClientGate, parse_client_keys
 from app.errors import AppError, install_error_handlers
 from app.jobs import JobManager, JobStore, build_limits, remove_leftovers
 from app.limiter import ConcurrencyLimiter
@@ -70,7 +71,11 @@ def build_state(settings: Settings, metrics: Metrics) -> AppState:
                                                  settings.models_dir))
     limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue,
                                  settings.retry_after_s)
-    return AppState(settings, registry, job_manager, limiter, metrics, localize_image)
+    keys = settings.client_keys.get_secret_value() if settings.client_keys else ""
+    admin = settings.api_key.get_secret_value() if settings.api_key else None
+    clients = ClientGate(parse_client_keys(keys), settings.client_rate_per_min,
+                         settings.client_burst, admin)
+    return AppState(settings, registry, job_manager, limiter, metrics, localize_image, clients)
 
 
 def refuse_when_full(scope: Scope) -> AppError | None:

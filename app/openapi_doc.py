@@ -94,6 +94,8 @@ _ERRORS: dict[int, dict[str, Any]] = {
     415: _error("unsupported_media_type", "image must be a JPEG or PNG file"),
     422: _error("invalid_field", "prior.radius_m must be a positive number of metres",
                 field="prior.radius_m"),
+    429: _error("too_many_requests", "client 'arapp' is over its rate of 60 localizations a "
+                "minute; retry after 1 s", client="arapp", rate_per_min=60.0),
     503: _error("overloaded", "server busy: 2 localizations running and 2 waiting; retry "
                 "later", max_concurrency=2, max_queue=2),
     504: _error("timeout", "the localization did not finish within 30 s"),

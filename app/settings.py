@@ -22,6 +22,18 @@ class Settings(BaseSettings):
     default_map: str = Field(default="demo", description="map used when a query names none")
     api_key: SecretStr | None = Field(
         default=None, description="key of the admin endpoints (X-API-Key); unset = disabled")
+    client_keys: SecretStr | None = Field(
+        default=None,
+        description="keys POST /localize requires in X-API-Key, 'name:key,name:key' (keys "
+                    "of 16 characters or more; the admin key works too); unset = /localize "
+                    "is open to everyone")
+    client_rate_per_min: float = Field(
+        default=0.0, ge=0, allow_inf_nan=False,
+        description="localizations a minute each client key may start (429 with "
+                    "Retry-After past it); 0 = no limit")
+    client_burst: int = Field(default=10, ge=1,
+                              description="localizations a client key may start at once "
+                                          "before its rate applies")
     max_image_bytes: int = Field(default=10 * MiB, gt=0, description="largest query upload")
     max_image_pixels: int = Field(default=4096 * 4096, gt=0, description="largest width*height")
     # The admission limits bound the latency of an admitted request: about
@@ -159,6 +171,16 @@ class Settings(BaseSettings):
     @classmethod
     def _empty_key_is_none(cls, v: SecretStr | None) -> SecretStr | None:
         return v if v is not None and v.get_secret_value() else None
+
+    @field_validator("client_keys")
+    @classmethod
+    def _client_keys(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is None or not v.get_secret_value().strip():
+            return None
+        from app.clients import parse_client_keys
+
+        parse_client_keys(v.get_secret_value())  # ValueError in words
+        return v
 
     @field_validator("build_jobs")
     @classmethod

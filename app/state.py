@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 from fastapi import Request
 
+from app.clients import ClientGate
 from app.errors import NotReadyError
 from app.jobs import JobManager
 from app.limiter import ConcurrencyLimiter
@@ -36,6 +37,7 @@ class AppState:
     limiter: ConcurrencyLimiter
     metrics: Metrics
     localize: Localizer
+    clients: ClientGate
 
 
 def get_state(request: Request) -> AppState:

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from fastapi import APIRouter, Depends, File, Form, Query, Request, Response, UploadFile
 from fastapi.routing import APIRoute
 
+from app.auth import OPTIONAL_CLIENT, require_client
 from app.errors import ConflictError, InvalidFieldError, PayloadTooLargeError
 from app.imaging import inspect
 from app.limiter import Admission
@@ -238,8 +239,11 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float],
     return LocalizeResponse(**doc)
 
 
-@router.post("/localize", response_model=LocalizeResponse, openapi_extra=_IMAGE_ENCODING,
-             responses=error_responses(400, 404, 408, 409, 413, 415, 422, 503, 504))
+@router.post("/localize", response_model=LocalizeResponse,
+             openapi_extra=_IMAGE_ENCODING | OPTIONAL_CLIENT,
+             dependencies=[Depends(require_client)],
+             responses=error_responses(400, 401, 403, 404, 408, 409, 413, 415, 422, 429, 503,
+                                       504))
 async def localize(
     request: Request,
     state: Annotated[AppState, Depends(get_state)],
