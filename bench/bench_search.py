@@ -32,7 +32,12 @@ from typing import Any
 
 import numpy as np
 
-from core.build.mapbuild import BuildContext, features3d_stage, trainingset_stage
+from core.build.mapbuild import (
+    STAGE_SECONDS,
+    BuildContext,
+    features3d_stage,
+    trainingset_stage,
+)
 from core.build.presets import build_config
 from core.config import merge_config
 from core.errors import InvalidInputError
@@ -45,6 +50,7 @@ from core.matching.matcher import (
     train_matcher,
 )
 from core.parallel import Parallel
+from core.progress import StagedProgress
 
 HOLDOUT_ROWS = 100_000
 
@@ -60,7 +66,7 @@ def training_rows(scene_dir: str, work: str, cfg: dict[str, Any]
     thin = (cfg["cloud"]["voxel_size"],) if cfg["cloud"]["voxel_size"] is not None else ()
     ctx = BuildContext(cfg, Path(work), train, (str(scene.cloud_path.resolve()), st.st_size,
                                                  st.st_mtime_ns, *shifted, *thin),
-                       lambda s, f: None, Parallel())
+                       StagedProgress(None, STAGE_SECONDS), Parallel())
     cloud = scene.load_cloud(voxel_size=cfg["cloud"]["voxel_size"],
                              max_points=int(cfg["cloud"]["max_points"]))
     kp_xyz, desc3d, k3 = features3d_stage(ctx, cloud)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable, Mapping
 from typing import TextIO
 
 MIN_FRACTION_FOR_ETA = 0.02  # below this the estimate is noise
@@ -58,3 +59,43 @@ class ConsoleProgress:
             self.last = f
         self.stage = stage
         self.stream.flush()
+
+
+class StagedProgress:
+    """Progress of a run made of named stages, each reporting its own fraction (0-1 within
+    the stage): mapped to the share of the whole run by the stages' ``weights`` (their
+    expected seconds, in run order), and never below a share reported before (a stage whose
+    own fraction goes back, or restarts, holds the bar). ``say`` (label, share) gets the
+    result; None: nothing is reported."""
+
+    def __init__(self, say: Callable[[str, float], None] | None,
+                 weights: Mapping[str, float]) -> None:
+        total = float(sum(weights.values()))
+        if not weights or total <= 0 or min(weights.values()) < 0:
+            raise ValueError("stage weights must be non-negative with a positive sum")
+        self._say = say
+        self.spans: dict[str, tuple[float, float]] = {}
+        start = 0.0
+        for name, w in weights.items():
+            self.spans[name] = (start / total, (start + w) / total)
+            start += w
+        self.last = 0.0
+
+    def report(self, stage: str, label: str, fraction: float) -> None:
+        """Stage ``stage`` is ``fraction`` done; ``label`` is what the bar shows."""
+        a, b = self.spans[stage]
+        f = a + (b - a) * min(max(float(fraction), 0.0), 1.0)
+        self.last = max(self.last, f)
+        if self._say is not None:
+            self._say(label, self.last)
+
+    def stage(self, stage: str) -> Callable[[str, float], None]:
+        """The ``(label, fraction within the stage)`` callback of one stage."""
+        if stage not in self.spans:
+            raise KeyError(f"unknown stage {stage!r}; known: {list(self.spans)}")
+        return lambda label, fraction: self.report(stage, label, fraction)
+
+    def done(self, label: str = "done") -> None:
+        self.last = 1.0
+        if self._say is not None:
+            self._say(label, 1.0)

@@ -72,6 +72,9 @@ from core.query.camera import focal_warning, k1_warning
 FOREIGN_SEED = 500  # synthetic room seeds used here start at this (bench/ uses >= 1000)
 VIEWS_PER_ROOM = 10
 SAMPLES_PER_TASK = 4  # calibration images localized per task (each task rebuilds the fold map)
+# share of the calibration's time its fold matcher takes (the rest: localizing the
+# samples), for its progress; measured on fresh 7-Scenes (fast) and demo builds: 0.37, 0.54
+FOLD_SHARE = 0.45
 OWN_CAMERA = ("holdout", "degraded", "occluded")  # kinds sent with the scan's own intrinsics
 MIN_BIAS_SAMPLES = 5  # good poses of them a focal bias needs
 
@@ -393,7 +396,7 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                  "pose": {"min_inliers": int(ccfg["min_inliers"])}}
     chunks = [[(img, cam) for (_, img, cam, _), _ in todo[j:j + SAMPLES_PER_TASK]]
               for j in range(0, len(todo), SAMPLES_PER_TASK)]
-    say("calibration: localizing", 0.2)
+    say("calibration: localizing", FOLD_SHARE)
     results = []
     # in this process two tasks at once (localizing releases the GIL in SIFT, faiss, the
     # tree kernels and PoseLib); the results and their order are the same either way
@@ -401,7 +404,7 @@ def calibrate(cfg: Mapping[str, Any], train: Sequence[SceneImage], ts: TrainingS
                                                  "overrides": overrides},
                         threads=2 if par.in_process else 1):
         results.extend(got)
-        say("calibration: localizing", 0.2 + 0.8 * len(results) / len(todo))
+        say("calibration: localizing", FOLD_SHARE + (1 - FOLD_SHARE) * len(results) / len(todo))
     kinds = [kind for (kind, _, _, _), _ in todo]
     errors = [pose_errors(truth, pose) if truth is not None else (math.inf, math.inf)
               for ((_, _, _, truth), _), (_, _, pose, _) in zip(todo, results, strict=True)]

@@ -51,6 +51,7 @@ from core.matching.matcher import DescriptorMatcher, train_matcher
 from core.matching.trainingset import TrainingSet, pairs_for_image, sample_negatives, zbuffer
 from core.parallel import Parallel
 from core.pose.confidence import Calibration
+from core.progress import StagedProgress
 
 Progress = Callable[[str, float], None]
 
@@ -106,7 +107,7 @@ def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: n
     """The map's confidence model (core.build.calibrate), cached in the work dir; (None, why) when
     the scene cannot be calibrated (too few training images or results to fit); (None, None)
     when the preset does not calibrate."""
-    cfg, work, train, say = ctx.cfg, ctx.work, ctx.train, ctx.say
+    cfg, work, train = ctx.cfg, ctx.work, ctx.train
     if not cfg["calibrate"]["enabled"]:
         return None, None
     query_cfg = {k: cfg[k] for k in ("features2d", "candidates", "pose", "lift", "refine",
@@ -118,7 +119,7 @@ def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: n
         return (Calibration.from_dict(doc) if doc else None), str(got["note"]) or None
     try:
         cal, note = calibrate(cfg, train, ts, kp_xyz, desc3d, matcher, views, view_poses,
-                              progress=lambda s, f: say(s, 0.96 + 0.02 * f), par=ctx.par), None
+                              progress=ctx.progress.stage("calibrate"), par=ctx.par), None
     except InvalidInputError as e:
         cal, note = None, f"not calibrated, heuristic confidence: {e.message}"
     _store(work / "calibration.npz", key,
@@ -126,6 +127,15 @@ def _calibration(ctx: BuildContext, matcher_key: str, ts: TrainingSet, kp_xyz: n
                                                default=json_default)),
             "note": np.array(note or "")})
     return cal, note
+
+
+# expected seconds of each stage of a fresh build, in build order (core.progress.StagedProgress
+# maps each stage's own fraction to the share of the whole build): the mean of fresh builds
+# of the 7-Scenes dev scene (fast, 173 s) and the demo scene (demo, 143 s), 2 cores
+# (docs/benchmarks/service.md)
+STAGE_SECONDS: dict[str, float] = {
+    "checking": 2.5, "features3d": 23.0, "trainingset": 25.0, "matcher": 44.0,
+    "candidates": 6.0, "calibrate": 58.0, "preview": 0.1, "writing": 0.4}
 
 
 @dataclass(frozen=True)
@@ -138,7 +148,7 @@ class BuildContext:
     work: Path
     train: list[SceneImage]
     cloud_key: tuple[object, ...]
-    say: Progress
+    progress: StagedProgress
     par: Parallel
 
 
@@ -148,7 +158,8 @@ def features3d_stage(ctx: BuildContext, cloud: PointCloud) -> tuple[np.ndarray, 
     f3 = _cached(ctx.work / "features3d.npz", k3)
     if f3 is None:
         kp = tiles.extract(cloud.xyz, cloud.rgb, ctx.cfg["features3d"],
-                        progress=lambda s, f: ctx.say(f"features3d: {s}", 0.05 + 0.25 * f),
+                        progress=lambda s, f: ctx.progress.report("features3d",
+                                                                  f"features3d: {s}", f),
                         par=ctx.par)
         f3 = {"xyz": kp.xyz, "descriptors": kp.descriptors}
         _store(ctx.work / "features3d.npz", k3, f3)
@@ -242,7 +253,7 @@ def trainingset_stage(ctx: BuildContext, cloud_xyz: np.ndarray, kp_xyz: np.ndarr
     view_poses: list[Pose] = []
     n = len(ctx.train)
     for i, (got, lifted) in enumerate(cached):
-        ctx.say("training pairs", 0.3 + 0.4 * i / n)
+        ctx.progress.report("trainingset", "training pairs", i / n)
         if missing[i]:
             new_got, new_lifted = next(computed)  # a task computes what the cache lacks
             if got is None and new_got is not None:
@@ -290,7 +301,7 @@ def matcher_stage(ctx: BuildContext, ts: TrainingSet, desc3d: np.ndarray
         return DescriptorMatcher.from_arrays(got, json.loads(str(got["report"]))), km
     X, y = ts.pairs(desc3d)
     matcher = train_matcher(X, y, ts.pos_desc2d.shape[1], ctx.cfg["matcher"],
-                            progress=lambda s, f: ctx.say(s, 0.7 + 0.25 * f), par=ctx.par)
+                            progress=ctx.progress.stage("matcher"), par=ctx.par)
     del X, y
     report = json.dumps(matcher.report, default=json_default)
     _store(ctx.work / "matcher.npz", km, matcher.arrays() | {"report": np.array(report)})
@@ -301,14 +312,14 @@ def candidates_stage(ctx: BuildContext, ts: TrainingSet) -> CandidateIndex | Non
     """The fast preset's shortlist index over the training descriptors (None when off)."""
     if not ctx.cfg["candidates"]["enabled"]:
         return None
-    ctx.say("candidate index", 0.96)
+    ctx.progress.report("candidates", "candidate index", 0.0)
     return CandidateIndex.build(ts.pos_desc2d, ts.pos_kp3d, ctx.cfg["candidates"])
 
 
 def preview_stage(ctx: BuildContext, cloud: PointCloud) -> PointCloud:
     """The map's preview cloud for pictures (core.map.preview.make_preview: 2 cm voxels, at
     most 1.5 M points, float32), in the map's frame like the cloud."""
-    ctx.say("preview cloud", 0.98)
+    ctx.progress.report("preview", "preview cloud", 0.0)
     return make_preview(cloud, ctx.cfg["cloud"]["voxel_size"])
 
 
@@ -361,7 +372,7 @@ def build_map(scene_dir: str | Path, out_dir: str | Path, preset: str = "paper",
 def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
            cfg: dict[str, Any], work_dir: str | Path | None, progress: Progress | None,
            par: Parallel) -> BuildReport:
-    say = progress or (lambda stage, frac: None)
+    plan = StagedProgress(progress, STAGE_SECONDS)
     train = scene.split("train")
     check_image_files(train)  # sizes as declared, before anything is computed
     work = Path(work_dir) if work_dir else out_dir.parent / f".{out_dir.name}.work"
@@ -373,11 +384,12 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
     # thinning on load changes every point: its voxel size is in the key too
     thin = (cfg["cloud"]["voxel_size"],) if cfg["cloud"]["voxel_size"] is not None else ()
     ctx = BuildContext(cfg, work, train, (str(scene.cloud_path.resolve()), st.st_size,
-                                          st.st_mtime_ns, *shifted, *thin), say, par)
+                                          st.st_mtime_ns, *shifted, *thin), plan, par)
     with clock("features3d"):
-        say("loading cloud", 0.0)
+        plan.report("checking", "loading cloud", 0.0)
         cloud = scene.load_cloud(voxel_size=cfg["cloud"]["voxel_size"],
                                  max_points=int(cfg["cloud"]["max_points"]))
+        plan.report("checking", "checking the training poses", 0.6)
         views = check_views(cloud, train, cfg["views"]) if cfg["views"]["check"] else None
         if views is not None and views.weak:  # views.allow_weak: built without them
             train = [im for im in train if im.file not in set(views.weak)]
@@ -397,7 +409,7 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
                                              out.view_poses)
     with clock("preview"):
         preview = preview_stage(ctx, cloud)
-    say("writing map", 0.98)
+    plan.report("writing", "writing map", 0.0)
     meta = {
         "preset": preset, "config": cfg, "created_at": time.time(),
         "scene": {"path": str(Path(scene_dir).resolve()), "n_train_images": len(train),
@@ -412,6 +424,6 @@ def _build(scene: Scene, scene_dir: str | Path, out_dir: Path, preset: str,
     if cal_note:
         meta["calibration_error"] = cal_note
     version = save_map(out_dir, meta, kp_xyz, desc3d, matcher, cand, lifted, preview)
-    say("done", 1.0)
+    plan.done("done")
     return BuildReport(out_dir, version, len(cloud), len(kp_xyz), len(train), len(ts.pos_kp3d),
                        len(ts.neg_pos), time.perf_counter() - t_all, clock.seconds)

@@ -121,6 +121,11 @@ def _subsample(n: int, cap: int, y: np.ndarray, rng: np.random.Generator) -> np.
     return np.sort(np.concatenate(idx))
 
 
+# share of a halving search's matcher training its rungs take (the rest: the final fit), for
+# its progress; measured on a fresh 7-Scenes dev build: 0.63
+HALVING_SHARE = 0.6
+
+
 def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
                   config: Mapping[str, Any] | None = None,
                   progress: Callable[[str, float], None] | None = None,
@@ -181,13 +186,15 @@ def train_matcher(X: np.ndarray, y: np.ndarray, dim2d: int,
     best_f = (max(results_f, key=lambda r: r["f05"]) if results_f else
               {"n_trees": grid_f[0][0], "max_splits": grid_f[0][1],
                "positive_weight": grid_f[0][2]})
-    if cfg["search"] == "halving":
+    halving = cfg["search"] == "halving"
+    if halving:  # its rungs: the first HALVING_SHARE of the stage's progress
         results_c, results_f, best_c, best_f = search.halving_search(
-            X, y, tr, va, grid_c, grid_f, cfg, par, n_jobs, say, dim2d)
+            X, y, tr, va, grid_c, grid_f, cfg, par, n_jobs,
+            lambda s, f: say(s, HALVING_SHARE * f), dim2d)
     search_seconds = time.perf_counter() - t0
 
     fit = _subsample(len(X), int(cfg["fit_max_samples"]), y, rng)
-    say("matcher: final fit", len(specs) / total)
+    say("matcher: final fit", HALVING_SHARE if halving else len(specs) / total)
     final = [("tree", best_c["max_splits"], best_c["positive_weight"], seed),
              *forest_specs(int(best_f["n_trees"]), best_f["max_splits"],
                            best_f["positive_weight"], seed)]

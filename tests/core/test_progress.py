@@ -50,3 +50,27 @@ def test_terminal_redraws_one_line_per_stage() -> None:
     assert text.count("\n") == 2  # a stage change keeps the finished line, and the end
     assert "[#####.....]  50.0% matcher" in text
     assert text.endswith("left\n")
+
+
+def test_staged_progress_maps_stage_fractions_by_weight_and_never_goes_back() -> None:
+    """Issue 30 item 2: the build's bar went back from 82.5 % to 70 % (the matcher search's
+    last rung, then its final fit) and calibration, a third to two thirds of a build, spanned
+    96 -> 98 %."""
+    from core.progress import StagedProgress
+
+    seen: list[tuple[str, float]] = []
+    p = StagedProgress(lambda s, f: seen.append((s, f)), {"a": 10.0, "b": 30.0, "c": 60.0})
+    assert p.spans == {"a": (0.0, 0.1), "b": (0.1, 0.4), "c": (0.4, 1.0)}
+    p.report("a", "first", 0.5)
+    p.stage("b")("second", 0.5)
+    p.report("b", "second, again", 0.2)  # a stage that restarts holds the bar
+    p.report("c", "third", 2.0)  # clamped to its stage
+    assert [round(f, 6) for _, f in seen] == [0.05, 0.25, 0.25, 1.0]
+    assert seen[2][0] == "second, again"
+    with pytest.raises(KeyError, match="unknown stage"):
+        p.stage("d")
+    with pytest.raises(ValueError, match="weights"):
+        StagedProgress(None, {"a": 0.0})
+    quiet = StagedProgress(None, {"a": 1.0})
+    quiet.report("a", "x", 0.3)
+    assert quiet.last == 0.3
