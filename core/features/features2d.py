@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,21 +69,41 @@ def extract_2d(image: np.ndarray, config: Mapping[str, Any] | None = None) -> Fe
     )
 
 
+def _rescaled(f: Features2D, rx: float, ry: float) -> Features2D:
+    """``f`` as extracted from the image resampled by (rx, ry) (OpenCV pixel centres)."""
+    xy = (f.keypoints + 0.5) * np.array([rx, ry]) - 0.5
+    return Features2D(xy, f.descriptors, (f.scales * np.float32(np.sqrt(rx * ry))).astype(
+        np.float32), f.angles)
+
+
 class FeatureCache:
     """One query image's features, shared by its localizations in several maps
-    (core.query.multimap): ``get`` computes them once per features2d config and query scale, so a
-    map built with other SIFT options still gets its own. One cache per query image; not for
-    use from several threads at once."""
+    (core.query.multimap): ``get`` computes them once per features2d config and query size,
+    so a map built with other SIFT options still gets its own. Maps whose query sizes are
+    within ``SHARE_TOLERANCE`` of one computed already (their training cameras a few per
+    mille apart: the 7-Scenes maps of one kitchen asked for 512, 514 and 513 px) share it,
+    its keypoints and scales rescaled to their size. One cache per query image, used by one
+    thread (the maps are localized in turn: docs/decisions/0025)."""
+
+    SHARE_TOLERANCE = 0.02
 
     def __init__(self) -> None:
-        self._got: dict[str, Features2D] = {}
+        self._got: dict[str, list[tuple[tuple[int, int], Features2D]]] = {}
 
-    def get(self, config: Mapping[str, Any], scale: object,
+    def get(self, config: Mapping[str, Any], size: Sequence[int],
             compute: Callable[[], Features2D]) -> Features2D:
-        key = json.dumps([config, scale], sort_keys=True, default=str)
-        if key not in self._got:
-            self._got[key] = compute()
-        return self._got[key]
+        """The features of the query at ``size`` (width, height px) under ``config``."""
+        entries = self._got.setdefault(json.dumps(config, sort_keys=True, default=str), [])
+        w, h = int(size[0]), int(size[1])
+        for (cw, ch), f in entries:
+            if (cw, ch) == (w, h):
+                return f
+        for (cw, ch), f in entries:
+            if max(abs(w / cw - 1), abs(h / ch - 1)) <= self.SHARE_TOLERANCE:
+                return _rescaled(f, w / cw, h / ch)
+        f = compute()
+        entries.append(((w, h), f))
+        return f
 
     def __len__(self) -> int:
-        return len(self._got)
+        return sum(len(v) for v in self._got.values())

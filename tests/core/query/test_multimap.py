@@ -77,13 +77,23 @@ def test_feature_cache_computes_once_per_config_and_scale() -> None:
 
     def compute() -> Features2D:
         calls.append(1)
-        return Features2D(np.zeros((0, 2)), np.zeros((0, 128), np.float32), np.zeros(0),
-                          np.zeros(0))
+        return Features2D(np.array([[0.0, 0.0], [511.0, 383.0]]),
+                          np.zeros((2, 128), np.float32), np.array([2.0, 4.0], np.float32),
+                          np.zeros(2, np.float32))
 
     cache = FeatureCache()
-    a = cache.get({"n": 1}, 512, compute)
-    assert cache.get({"n": 1}, 512, compute) is a
-    cache.get({"n": 2}, 512, compute)
-    cache.get({"n": 1}, 640, compute)
+    a = cache.get({"n": 1}, (512, 384), compute)
+    assert cache.get({"n": 1}, (512, 384), compute) is a
+    cache.get({"n": 2}, (512, 384), compute)
+    cache.get({"n": 1}, (640, 480), compute)
     assert len(calls) == 3
     assert len(cache) == 3
+    # a size within 2 % (maps whose training cameras differ by a few per mille) shares it,
+    # rescaled about OpenCV's pixel centres
+    near = cache.get({"n": 1}, (514, 385), compute)
+    assert len(calls) == 3
+    np.testing.assert_allclose(near.keypoints[1], [(511.5 * 514 / 512) - 0.5,
+                                                   (383.5 * 385 / 384) - 0.5])
+    np.testing.assert_allclose(near.keypoints[0], [0.5 * 514 / 512 - 0.5, 0.5 * 385 / 384 - 0.5])
+    assert near.descriptors is a.descriptors
+    assert near.scales[1] > a.scales[1]
