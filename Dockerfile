@@ -1,5 +1,8 @@
 # scanloc service image: `docker build -t scanloc . && docker run -p 8000:8000 -v scanloc-models:/data/models scanloc`
-# On first start with an empty models volume it builds the synthetic demo map (a few minutes).
+# The synthetic demo map is built into the image (about 2.5 minutes of the image build): on a
+# first start with an empty models volume it is copied there, and the container answers in
+# seconds. The base image is named by tag: pin it by digest in your registry
+# (FROM python:3.11-slim@sha256:...); the project's build machines reach no image registry.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -16,10 +19,16 @@ RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin scanloc
 
 WORKDIR /opt/scanloc
 COPY pyproject.toml README.md requirements.lock ./
-RUN pip install -r requirements.lock
+# every package, setuptools included, by version and sha256 (make lock)
+RUN pip install --require-hashes -r requirements.lock
 COPY core ./core
 COPY app ./app
 RUN pip install --no-deps . && python -c "import open3d, app.main, app.server, core.build.mapbuild"
+# the demo map, copied into an empty models volume at the first start (docker-entrypoint.sh)
+RUN scanloc demo-scene /opt/scanloc/demo-scene --seed 0 \
+    && scanloc build-map /opt/scanloc/demo-scene --out /opt/scanloc/seed-models/demo \
+        --preset demo --work-dir /opt/scanloc/demo-work \
+    && rm -rf /opt/scanloc/demo-work
 
 COPY scripts/docker-entrypoint.sh /usr/local/bin/scanloc-entrypoint
 
@@ -33,7 +42,8 @@ VOLUME ["/data/models"]
 USER scanloc
 WORKDIR /home/scanloc
 EXPOSE 8000
-HEALTHCHECK --interval=30s --timeout=5s --start-period=15m --retries=3 \
-    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('PORT', '8000'), timeout=4)" || exit 1
+# healthy = ready: the default map is loaded (/readyz); docker-compose.yml uses this one too
+HEALTHCHECK --interval=15s --timeout=5s --start-period=2m --retries=3 \
+    CMD python -c "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('PORT', '8000'), timeout=4)" || exit 1
 
 ENTRYPOINT ["scanloc-entrypoint"]

@@ -4,8 +4,9 @@
 #   docker compose up -d --build          # http://localhost:8000 (SCANLOC_PORT to change)
 #
 # - builder: the only process that writes maps (POST /maps, DELETE /maps/{id}, GET /jobs/{id},
-#   all routed to it by the proxy); on a first start with an empty volume it builds the demo
-#   map (a few minutes; the replicas answer /readyz 503 until it is there). No published port.
+#   all routed to it by the proxy); on a first start with an empty volume it copies the demo
+#   map built into the image (seconds; the replicas answer /readyz 503 until it is there). No
+#   published port.
 # - replica1, replica2: serve /localize and the map listings from the volume mounted
 #   read-only (SCANLOC_ROLE=replica: they write nothing); every SCANLOC_MAP_POLL_S seconds they
 #   load new and changed maps and drop deleted ones, without a restart.
@@ -16,20 +17,11 @@ x-scanloc: &scanloc
   build: .
   image: scanloc:latest
   restart: unless-stopped
-  healthcheck:
-    # ready = the default map is loaded (the image's own healthcheck only asks /healthz)
-    test:
-      - CMD
-      - python
-      - -c
-      - import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)
-    interval: 15s
-    timeout: 5s
-    retries: 3
-    start_period: 15m  # the builder's first start builds the demo map
+  # the image's healthcheck: ready = the default map is loaded (/readyz)
 
 x-replica: &replica
   <<: *scanloc
+  mem_limit: ${SCANLOC_REPLICA_MEMORY:-3g}  # a served map and its queries
   environment:
     SCANLOC_ROLE: replica
     SCANLOC_MAP_POLL_S: "5"
@@ -41,6 +33,7 @@ x-replica: &replica
 services:
   builder:
     <<: *scanloc
+    mem_limit: ${SCANLOC_BUILDER_MEMORY:-12g}  # map builds (each in its own process)
     environment:
       SCANLOC_ROLE: all
       SCANLOC_MAP_POLL_S: "5"
@@ -60,10 +53,14 @@ services:
       - "${SCANLOC_PORT:-8000}:8080"
     volumes:
       - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
-    depends_on:
-      - replica1
-      - replica2
-      - builder
+    mem_limit: 256m
+    depends_on:  # the proxy starts once the services answer /readyz
+      replica1:
+        condition: service_healthy
+      replica2:
+        condition: service_healthy
+      builder:
+        condition: service_healthy
 
 volumes:
   models: {}

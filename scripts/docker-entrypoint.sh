@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Container start: build the demo map when the models volume holds no map yet, then serve.
+# Container start: when the models volume holds no map yet, copy the demo map built into the
+# image (SCANLOC_SEED_MODELS, default /opt/scanloc/seed-models) or, without it, build one;
+# then serve.
 # Extra arguments go to the launcher (python -m app.server --help, e.g. --log-level debug).
 # Run ONE building server process per models dir: the job worker and its SQLite records are
 # per process; any number of read-only replicas (SCANLOC_ROLE=replica, docker-compose.yml)
@@ -16,6 +18,11 @@ if [ "${SCANLOC_ROLE:-all}" = replica ]; then
   echo "scanloc: read-only replica of the maps in $models (the builder writes them)" >&2
 else
   mkdir -p "$models"
+  seed="${SCANLOC_SEED_MODELS:-/opt/scanloc/seed-models}/$default_map"
+  if ! compgen -G "$models/*/map.json" >/dev/null && [ -f "$seed/map.json" ]; then
+    echo "scanloc: no map in $models: copying the image's demo map '$default_map'" >&2
+    cp -r "$seed" "$models/.$default_map.copy" && mv "$models/.$default_map.copy" "$models/$default_map"
+  fi
   if ! compgen -G "$models/*/map.json" >/dev/null; then
     echo "scanloc: no map in $models: building the demo map '$default_map' (first start only)" >&2
     scene="$models/.demo-scene"

@@ -27,7 +27,7 @@ BIN = Path(sys.executable).parent
 def _pins(path: Path) -> dict[str, str]:
     pins = {}
     for line in path.read_text().splitlines():
-        m = re.fullmatch(r"([A-Za-z0-9._-]+)==(\S+)", line.strip())
+        m = re.fullmatch(r"([A-Za-z0-9._-]+)==([^\s\\]+)(?:\s*\\)?", line.strip())
         if m:
             pins[re.sub(r"[-_.]+", "-", m.group(1)).lower()] = m.group(2)
     return pins
@@ -47,9 +47,16 @@ def test_lockfiles_pin_every_dependency_consistently() -> None:
     runtime, dev = _pins(ROOT / "requirements.lock"), _pins(ROOT / "requirements-dev.lock")
     assert _requirement_names(project["dependencies"]) <= set(runtime)
     assert _requirement_names(project["optional-dependencies"]["dev"]) <= set(dev)
+    runtime.pop("setuptools", None)  # pinned only for the image's hash-checked install
     assert {k: dev.get(k) for k in runtime} == runtime
     text = (ROOT / "Dockerfile").read_text()
-    assert "pip install -r requirements.lock" in text
+    assert "pip install --require-hashes -r requirements.lock" in text
+    # issue 30 item 7: every pin of the image's lock carries its sha256
+    lock = (ROOT / "requirements.lock").read_text()
+    blocks = re.split(r"\n(?=[A-Za-z0-9._-]+==)", lock.split("\n", 1)[1])
+    pinned = [b for b in blocks if re.match(r"[A-Za-z0-9._-]+==", b)]
+    assert len(pinned) == len(_pins(ROOT / "requirements.lock"))
+    assert all("--hash=sha256:" in b for b in pinned)
     assert "requirements-dev.lock" in (ROOT / "scripts" / "setup.sh").read_text()
 
 
@@ -69,8 +76,23 @@ def test_dockerfile_copies_existing_files_and_runs_as_non_root() -> None:
     assert re.search(r"^USER (?!root)\S+", text, re.M)
     assert "VOLUME" in text
     assert "HEALTHCHECK" in text
-    assert "/healthz" in text
+    assert "/readyz" in text.split("HEALTHCHECK", 1)[1]
     assert "curl" not in text.split("HEALTHCHECK", 1)[1]
+    assert "/opt/scanloc/seed-models/demo" in text  # the demo map is in the image
+
+
+def test_compose_gates_the_proxy_on_healthy_services_with_memory_limits() -> None:
+    """Issue 30 item 7: two healthchecks (/healthz in the image, /readyz in compose), a
+    proxy started before the services were ready, no memory limits."""
+    import yaml
+
+    doc = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    services = doc["services"]
+    assert all("healthcheck" not in s for s in services.values())  # the image's one
+    proxy = services["proxy"]
+    assert proxy["depends_on"] == {name: {"condition": "service_healthy"}
+                                   for name in ("replica1", "replica2", "builder")}
+    assert all("mem_limit" in s for s in services.values())
 
 
 @pytest.mark.parametrize("script", ["scripts/docker-entrypoint.sh", "scripts/serve.sh"])
@@ -100,6 +122,16 @@ def test_entrypoint_builds_no_map_when_one_exists(tmp_path: Path, models: Path) 
     assert lines[0] == f"scanloc demo-scene {empty}/.demo-scene --seed 0"
     assert lines[1] == f"scanloc build-map {empty}/.demo-scene --out {empty}/demo --preset demo"
     assert lines[2].startswith("python -m app.server --host 0.0.0.0")
+    # the image's demo map (issue 30 item 7: it was built at the first container start)
+    seed = tmp_path / "seed"
+    shutil.copytree(models / "demo", seed / "demo")
+    fresh = tmp_path / "fresh"
+    env |= {"SCANLOC_MODELS_DIR": str(fresh), "SCANLOC_SEED_MODELS": str(seed)}
+    run = subprocess.run(["bash", str(ROOT / "scripts/docker-entrypoint.sh")], env=env,
+                         capture_output=True, text=True, check=True)
+    assert run.stdout.splitlines()[0].startswith("python -m app.server")  # nothing built
+    assert "copying the image's demo map" in run.stderr
+    assert (fresh / "demo" / "map.json").read_bytes() == (seed / "demo" / "map.json").read_bytes()
 
 
 def test_serve_script_end_to_end(models: Path, demo: Demo, tmp_path: Path) -> None:

@@ -81,6 +81,8 @@ def _replicas(services: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def test_compose_services_volume_modes_and_healthchecks() -> None:
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    assert "/readyz" in dockerfile.split("HEALTHCHECK", 1)[1]
     doc = _compose()
     services = doc["services"]
     assert {"proxy", "builder"} <= set(services)
@@ -93,8 +95,7 @@ def test_compose_services_volume_modes_and_healthchecks() -> None:
     for name, svc in scanloc.items():
         build = svc["build"]
         assert (build if isinstance(build, str) else build.get("context", ".")) == ".", name
-        test = svc["healthcheck"]["test"]
-        assert "/readyz" in (test if isinstance(test, str) else " ".join(test)), name
+        assert "healthcheck" not in svc, f"{name}: the image's healthcheck (/readyz) only"
         models = [m for m in _mounts(svc) if m[0] == "models"]
         assert [m[1] for m in models] == [MODELS_IN_IMAGE], (name, models)
         read_only = models[0][2]
@@ -153,7 +154,7 @@ def test_proxy_config_balances_the_replicas_and_routes_writes_to_the_builder() -
     assert sorted(upstreams[upstream_of("/localize")]) == sorted(
         (name, port) for name in _replicas(services))
     assert upstream_of("/") == upstream_of("/localize")
-    assert upstreams[upstream_of("/jobs/")] == [("builder", port)]
+    assert upstreams[upstream_of("/jobs")] == [("builder", port)]
     # /maps: GET and HEAD to the replicas, every other method (POST, DELETE) to the builder
     m = re.search(r"proxy_pass\s+http://\$(\w+);", locations["/maps"])
     assert m
