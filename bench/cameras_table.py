@@ -19,24 +19,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from summarize import no_paths
+
 METHODS = ("scanloc-exact", "scanloc-approximate", "scanloc-unknown", "peer")
-
-
-def _no_paths(v: Any) -> Any:
-    """``v`` with every absolute path (a string starting with '/') cut to its last part, so
-    that a committed file names no machine's directories."""
-    if isinstance(v, str) and v.startswith("/"):
-        return Path(v).name
-    if isinstance(v, list):
-        return [_no_paths(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _no_paths(x) for k, x in v.items()}
-    return v
 
 
 def summary_doc(run: dict[str, Any]) -> dict[str, Any]:
     """``run`` without its per-query records, and without machine paths."""
-    out = {k: _no_paths(v) for k, v in run.items() if k != "variants"}
+    out = {k: no_paths(v) for k, v in run.items() if k != "variants"}
     out["variants"] = {
         name: {"family": v.get("family"), "about": v.get("about"), "seconds": v.get("seconds"),
                "methods": {m: {"summary": e.get("summary")} for m, e in v["methods"].items()}}
