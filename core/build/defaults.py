@@ -60,9 +60,10 @@ CALIBRATE: dict[str, Any] = {
 
 # core.build.viewcheck: do the training poses agree with the cloud? Checked right after the
 # cloud is loaded, before any expensive stage. Each view's photo is compared with the cloud
-# rendered at its pose (colour normalised cross-correlation at agreement_size pixels; a
-# correct pose scored 0.21-0.9 on the 7-Scenes kitchen, the demo and realistic rooms, a pose
-# of another view or rolled 90 deg -0.3-0.3, median about 0).
+# rendered at its pose (colour normalised cross-correlation at agreement_size pixels or half
+# of it, the better: a coarse cloud's colours are smooth). A correct pose scored 0.21-0.9 on
+# the 7-Scenes kitchen, the demo and realistic rooms, a pose of another view or rolled 90 deg
+# -0.3-0.3, median about 0.
 VIEWS: dict[str, Any] = {
     "check": True,
     "min_agreement": 0.15,     # a view whose photo agrees less with the cloud is weak

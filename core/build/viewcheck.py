@@ -12,6 +12,7 @@ map without them (listed in map.json ``views.weak``).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -76,6 +77,15 @@ def _render(xyz: np.ndarray, rgb: np.ndarray, R: np.ndarray, t: np.ndarray, cam:
     return img
 
 
+def _halved(img: np.ndarray) -> np.ndarray:
+    """(H // 2, W // 2, 3): the mean of each 2x2 block's covered pixels (nan where none)."""
+    h, w = img.shape[0] // 2 * 2, img.shape[1] // 2 * 2
+    blocks = img[:h, :w].reshape(h // 2, 2, w // 2, 2, 3)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-nan blocks stay nan
+        return np.nanmean(blocks, axis=(1, 3))
+
+
 def _agreement(rendered: np.ndarray, photo: np.ndarray, min_coverage: float
                ) -> tuple[float, float]:
     covered = np.isfinite(rendered[..., 0])
@@ -119,8 +129,12 @@ def check_views(cloud: PointCloud, train: Sequence[SceneImage], cfg: Mapping[str
         R, t = im.cam_from_world.R, im.cam_from_world.t
         if inverse:
             R, t = R.T, -R.T @ t
-        a, c = _agreement(_render(xyz, rgb, R, t, im.camera, size), photos[i], min_c)
-        return ViewAgreement(im.file, a, c)
+        rendered = _render(xyz, rgb, R, t, im.camera, size)
+        a, c = _agreement(rendered, photos[i], min_c)
+        # a coarse cloud's colours are smooth: compare at half the size too, the better one
+        a2, _ = _agreement(_halved(rendered), _halved(photos[i]), min_c)
+        best = max(a, a2) if np.isfinite(a2) else a
+        return ViewAgreement(im.file, best, c)
 
     def is_weak(v: ViewAgreement) -> bool:
         return v.coverage < min_c or (not grey and not v.agreement >= min_a)

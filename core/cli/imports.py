@@ -21,19 +21,25 @@ def console_progress() -> Callable[[str, float], None]:
 
 
 def check_imported(scene: Path) -> dict[str, object] | None:
-    """The view check of a scene just written (core.build.viewcheck, as build-map runs it):
-    SceneFormatError when its poses look inverted or in another frame; a warning on stderr
-    per weak view (build-map refuses them unless --allow-weak-views). Its summary, or None
-    for a scene without training images."""
+    """The view check of a scene just written (core.build.viewcheck, as build-map runs it),
+    as warnings on stderr: the scene is written either way, and build-map refuses what the
+    check refuses (unless --allow-weak-views). Its summary, or None for a scene without
+    training images or one the check refused as a whole."""
     from core.build.defaults import VIEWS
     from core.build.viewcheck import check_views
+    from core.errors import SceneFormatError
     from core.io.scenes import read_scene
 
     s = read_scene(scene)
     train = s.split("train")
     if not train:
         return None
-    result = check_views(s.load_cloud(), train, VIEWS | {"allow_weak": True})
+    try:
+        result = check_views(s.load_cloud(), train, VIEWS | {"allow_weak": True})
+    except SceneFormatError as e:
+        print(f"scanloc: warning: {e.message} (build-map will refuse this scene)",
+              file=sys.stderr)
+        return None
     for f in result.weak:
         print(f"scanloc: warning: training view {f} does not agree with the cloud at its pose "
               "(build-map refuses it unless --allow-weak-views)", file=sys.stderr)
