@@ -48,7 +48,7 @@ LOCALIZED: dict[str, Any] = {
                    "dist": None, "focal_sigma_px": None, "mode": "exact", "given": None},
     "attempts": [{"map_id": "demo", "success": True, "confidence": 0.999,
                   "num_inliers": 603, "reason": None}],
-    "render_png": None,
+    "render_png": None, "render_jpeg": None,
     "timings_ms": {"queue": 0.1, "decode": 4.1, "features2d": 93.0, "candidates": 40.2,
                    "matcher": 61.3, "pose": 12.0, "refine": 31.0, "confidence": 0.4,
                    "total": 246.0, "render": 0.0},

@@ -202,6 +202,10 @@ class LocalizeResponse(BaseModel):
         default=None, description="with render=true: the picture of the localization as a "
                                   "base64-encoded PNG (photo | the map's cloud rendered from "
                                   "the pose | inliers and reprojections); else null")
+    render_jpeg: str | None = Field(
+        default=None, description="with render=true and render_format=jpeg: the same picture "
+                                  "as a base64-encoded JPEG (render_png is then null); else "
+                                  "null")
     timings_ms: Timings = Field(description="milliseconds per stage; with several maps, the "
                                             "stages' times summed over the maps")
 

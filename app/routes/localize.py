@@ -158,12 +158,17 @@ def parse_prior(text: str | None) -> PosePrior | None:
         raise InvalidFieldError(e.message, field=e.details.get("field", "prior")) from e
 
 
+RENDER_JPEG_QUALITY = 85
 RenderQuery = Annotated[bool, Query(
     description="also draw the localization (the photo, the map's cloud rendered from the "
                 "estimated pose, the inliers joined to their reprojections; as `scanloc "
                 "visualize`) and return it as a base64 PNG in render_png. For looking, not "
                 "for the hot path: it adds ~0.3-0.5 s. 409 (code no_preview) for a map built "
                 "without a preview cloud")]
+RenderFormatQuery = Annotated[Literal["png", "jpeg"], Query(
+    description="the picture's encoding with render=true: 'png' (render_png, lossless, about "
+                "1-2 MB of base64 for a VGA photo) or 'jpeg' (render_jpeg, quality "
+                f"{RENDER_JPEG_QUALITY}, about a tenth of that)")]
 RenderForm = Annotated[bool | None, Form(
     alias="render", json_schema_extra=not_null,
     description="the render query parameter as a form field (either asks for the picture)")]
@@ -207,8 +212,11 @@ def _check_previews(maps: list[Map]) -> None:
 
 
 def _render(state: AppState, m: Map, img: Any, intr: Intrinsics, res: LocalizationResult,
-            distortion: Any) -> str:
-    """The base64 PNG of ``res`` on map ``m`` (core.eval.visualize), from the map's preview."""
+            distortion: Any, fmt: str = "png") -> str:
+    """The base64 PNG (``fmt`` "png") or JPEG ("jpeg") of ``res`` on map ``m``
+    (core.eval.visualize), from the map's preview."""
+    import cv2
+
     from core.eval.visualize import render_localization
     from core.map.mapio import load_preview
 
@@ -217,13 +225,20 @@ def _render(state: AppState, m: Map, img: Any, intr: Intrinsics, res: Localizati
         raise ConflictError(f"map {m.map_id!r} holds no preview cloud", code="no_preview",
                             map_id=m.map_id)
     view = render_localization(cloud, img, intr.camera, res, distortion=distortion)
-    return base64.b64encode(view.png).decode("ascii")
+    data = view.png
+    if fmt == "jpeg":
+        ok, buf = cv2.imencode(".jpg", view.image, [cv2.IMWRITE_JPEG_QUALITY, RENDER_JPEG_QUALITY])
+        if not ok:  # a uint8 BGR picture always encodes
+            raise RuntimeError("cannot encode the localization picture as JPEG")
+        data = buf.tobytes()
+    return base64.b64encode(data).decode("ascii")
 
 
 def _response(m: Map, res: LocalizationResult, timings: dict[str, float],
               intrinsics: Intrinsics | None = None,
               attempts: list[dict[str, Any]] | None = None,
-              render_png: str | None = None, mode: Mode | None = None) -> LocalizeResponse:
+              render_png: str | None = None, mode: Mode | None = None,
+              render_jpeg: str | None = None) -> LocalizeResponse:
     """The result's one JSON shape (core.query.localize.LocalizationResult.to_dict), with the map,
     the intrinsics used (estimated ones where the pose estimated them), the service's own
     stage timings (queue and decode included) and every map's answer."""
@@ -233,7 +248,8 @@ def _response(m: Map, res: LocalizationResult, timings: dict[str, float],
         used = (intrinsics.to_dict() if used is None else used | {"given": intrinsics.to_dict()}
                 ) | {"mode": mode}
     doc |= {"map_id": m.map_id, "map_version": m.version, "timings_ms": Timings(**timings),
-            "intrinsics": used, "attempts": attempts, "render_png": render_png}
+            "intrinsics": used, "attempts": attempts, "render_png": render_png,
+            "render_jpeg": render_jpeg}
     if not doc["success"]:
         doc["reason"] = doc["reason"] or "no valid pose"
     return LocalizeResponse(**doc)
@@ -255,6 +271,7 @@ async def localize(
     width: Size = None, height: Size = None,
     min_confidence: MinConfidence = None, prior: PriorForm = None,
     render: RenderQuery = False,
+    render_format: RenderFormatQuery = "png",
     render_field: RenderForm = None,
 ) -> LocalizeResponse:
     """Localize one photo with pinhole intrinsics (pixel centres at integer coordinates,
@@ -334,7 +351,8 @@ async def localize(
         timings["total"] = (time.perf_counter() - t0) * 1e3
         if render:
             t1 = time.perf_counter()
-            drawn.append(_render(state, maps[got.chosen], img, intr, got.result, distortion))
+            drawn.append(_render(state, maps[got.chosen], img, intr, got.result, distortion,
+                                 render_format))
             timings["render"] = (time.perf_counter() - t1) * 1e3
         return got
 
@@ -342,9 +360,11 @@ async def localize(
     got = await state.limiter.run(work, timeout=state.settings.request_timeout_s,
                                   admission=admission if isinstance(admission, Admission)
                                   else None)
+    picture = drawn[0] if drawn else None
+    jpeg = render_format == "jpeg"
     out = _response(maps[got.chosen], got.result, timings, used[0][0] if used else None,
-                    [a.to_dict() for a in got.attempts()], drawn[0] if drawn else None,
-                    used[0][1] if used else None)
+                    [a.to_dict() for a in got.attempts()], None if jpeg else picture,
+                    used[0][1] if used else None, picture if jpeg else None)
     state.metrics.localizations.labels("success" if out.success else "failure").inc()
     state.metrics.observe_stages(timings)
     return out

@@ -197,7 +197,8 @@ class Client:
                  width: int | None = None, height: int | None = None,
                  min_confidence: float | None = None,
                  dist: tuple[float, ...] | None = None, render: bool = False,
-                 intrinsics: Intrinsics | IntrinsicsMode | None = None) -> Localization:
+                 intrinsics: Intrinsics | IntrinsicsMode | None = None,
+                 render_format: Literal["png", "jpeg"] = "png") -> Localization:
         """Localize one photo (POST /localize); safe to retry.
 
         image: a JPEG/PNG file path, JPEG/PNG bytes, or a uint8 array (H x W grey or
@@ -214,7 +215,8 @@ class Client:
         and/or ``{"gravity_cam": [...], "gravity_world": [...], "gravity_tolerance_deg": d}``.
         width, height: checked against the decoded image (422 if they differ).
         min_confidence: the confidence a pose needs to be a success (default: the map's).
-        render: also return the picture of the localization (``render_png``, PNG bytes).
+        render: also return the picture of the localization (``render_png``, PNG bytes, or
+        with render_format="jpeg" ``render_jpeg``, JPEG bytes about a tenth the size).
         intrinsics: an :class:`Intrinsics` (instead of fx, fy, cx, cy, dist: its fields, its
         width and height and its mode are sent), or how far to trust fx, fy: "exact",
         "approximate" (the focal length is estimated with the pose) or "unknown" (fx, fy
@@ -246,7 +248,11 @@ class Client:
         def body(_: contextlib.ExitStack) -> dict[str, Any]:
             return {"data": form, "files": {"image": (name, data, ctype)}}
 
-        path = "/localize?render=true" if render else "/localize"
+        path = "/localize"
+        if render:
+            path += "?render=true" + ("&render_format=jpeg" if render_format == "jpeg" else "")
+        elif render_format not in ("png", "jpeg"):
+            raise ValueError(f"render_format must be 'png' or 'jpeg', got {render_format!r}")
         response = self._request("POST", path, body, idempotent=True)
         return Localization.from_json(self._object(response))
 

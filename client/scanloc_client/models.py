@@ -197,6 +197,7 @@ class Localization:
     intrinsics: UsedIntrinsics | None = None
     warnings: tuple[str, ...] = ()
     render_png: bytes | None = field(default=None, repr=False)  # with render=True: a PNG
+    render_jpeg: bytes | None = field(default=None, repr=False)  # render_format="jpeg"
     raw: Mapping[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
@@ -231,6 +232,8 @@ class Localization:
                 warnings=tuple(str(w) for w in d.get("warnings") or ()),
                 render_png=(None if d.get("render_png") is None else
                             base64.b64decode(d["render_png"], validate=True)),
+                render_jpeg=(None if d.get("render_jpeg") is None else
+                             base64.b64decode(d["render_jpeg"], validate=True)),
                 raw=dict(d))
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise InvalidResponse(None, "invalid_response",

@@ -44,6 +44,34 @@ async def test_render_returns_the_picture_of_the_answer(models: Path, demo: Demo
 
 
 @pytest.mark.anyio
+async def test_render_as_jpeg_is_a_fraction_of_the_png(models: Path, demo: Demo) -> None:
+    """Issue 30 item 5: render_png was 1.66 MB of base64 on a VGA query."""
+    q = demo.queries[0]
+    async with serve(models) as (_, c):
+        png = (await c.post("/localize?render=true", files=image_file(q.data),
+                            data=q.form())).json()
+        r = await c.post("/localize?render=true&render_format=jpeg", files=image_file(q.data),
+                         data=q.form())
+        bad = await c.post("/localize?render=true&render_format=gif", files=image_file(q.data),
+                           data=q.form())
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["render_png"] is None
+    jpeg = base64.b64decode(body["render_jpeg"], validate=True)
+    assert jpeg[:3] == b"\xff\xd8\xff"
+    pic = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    ref = cv2.imdecode(np.frombuffer(base64.b64decode(png["render_png"]), np.uint8),
+                       cv2.IMREAD_COLOR)
+    assert pic is not None
+    assert ref is not None
+    assert pic.shape == ref.shape
+    assert np.mean(np.abs(pic.astype(float) - ref)) < 8  # the same picture
+    assert len(body["render_jpeg"]) < len(png["render_png"]) / 3
+    assert png["render_jpeg"] is None
+    assert_error(bad, 422)
+
+
+@pytest.mark.anyio
 async def test_render_on_a_map_without_preview_is_a_409(models: Path, demo: Demo) -> None:
     meta_path = models / "demo" / "map.json"
     meta = json.loads(meta_path.read_text())
