@@ -163,7 +163,7 @@ async def test_http_and_cli_share_one_result_shape(models: Path, demo: Demo) -> 
     doc = localize_image(m, img, Camera(q.fx, q.fy, q.cx, q.cy, q.width, q.height)).to_dict()
     # the HTTP answer folds the CLI's estimated_intrinsics into its intrinsics
     assert set(body) == set(doc) - {"estimated_intrinsics"} | {
-        "map_id", "map_version", "intrinsics", "attempts", "render_png"}
+        "map_id", "map_version", "intrinsics", "attempts", "render_png", "render_jpeg"}
     for key in ("success", "num_keypoints", "num_matches", "num_inliers", "confidence_model"):
         assert body[key] == doc[key], key
     np.testing.assert_allclose(body["world_from_cam"]["position"],
