@@ -27,7 +27,6 @@ from pathlib import Path, PurePosixPath
 from typing import IO
 
 from core.errors import InvalidInputError, SceneFormatError
-from core.io.scenes import read_scene
 
 _CHUNK = 1 << 20
 
@@ -223,16 +222,14 @@ def scene_root_of(extracted: Path) -> Path:
 def unpack_scene(archive: str | Path, dest: str | Path, limits: Limits) -> Path:
     """Extract the scene archive file ``archive`` into the new directory ``dest`` (removed
     again when anything fails) and return the scene directory in it (its root or its single
-    top directory), checked to hold training images. Raises InvalidInputError (its
-    ArchiveTooLargeError past ``limits``) or SceneFormatError in words."""
+    top directory; the build that follows checks its training images). Raises
+    InvalidInputError (its ArchiveTooLargeError past ``limits``) or SceneFormatError in
+    words."""
     dest = Path(dest)
     try:
         with open(archive, "rb") as f:
             extract_archive(f, dest, limits)
-        scene = scene_root_of(dest)
-        if not read_scene(scene).split("train"):
-            raise SceneFormatError("the scene has no images in the 'train' split")
-        return scene
+        return scene_root_of(dest)
     except BaseException:
         shutil.rmtree(dest, ignore_errors=True)
         raise
