@@ -215,8 +215,6 @@ def _render(state: AppState, m: Map, img: Any, intr: Intrinsics, res: Localizati
             distortion: Any, fmt: str = "png") -> str:
     """The base64 PNG (``fmt`` "png") or JPEG ("jpeg") of ``res`` on map ``m``
     (core.eval.visualize), from the map's preview."""
-    import cv2
-
     from core.eval.visualize import render_localization
     from core.map.mapio import load_preview
 
@@ -225,12 +223,7 @@ def _render(state: AppState, m: Map, img: Any, intr: Intrinsics, res: Localizati
         raise ConflictError(f"map {m.map_id!r} holds no preview cloud", code="no_preview",
                             map_id=m.map_id)
     view = render_localization(cloud, img, intr.camera, res, distortion=distortion)
-    data = view.png
-    if fmt == "jpeg":
-        ok, buf = cv2.imencode(".jpg", view.image, [cv2.IMWRITE_JPEG_QUALITY, RENDER_JPEG_QUALITY])
-        if not ok:  # a uint8 BGR picture always encodes
-            raise RuntimeError("cannot encode the localization picture as JPEG")
-        data = buf.tobytes()
+    data = view.jpeg(RENDER_JPEG_QUALITY) if fmt == "jpeg" else view.png
     return base64.b64encode(data).decode("ascii")
 
 

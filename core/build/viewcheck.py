@@ -152,7 +152,7 @@ def check_views(cloud: PointCloud, train: Sequence[SceneImage], cfg: Mapping[str
     result = ViewCheck(tuple(views), weak, not grey)
     if weak and not cfg["allow_weak"]:
         scores = {v.file: v for v in views}
-        listed = ", ".join(f"{f} ({_words(scores[f])})" for f in weak[:NAMED])
+        listed = ", ".join(f"{f} ({_words(scores[f], min_c)})" for f in weak[:NAMED])
         more = f" and {len(weak) - NAMED} more" if len(weak) > NAMED else ""
         raise SceneFormatError(
             f"{len(weak)} of {len(views)} training views do not agree with the cloud at their "
@@ -162,8 +162,8 @@ def check_views(cloud: PointCloud, train: Sequence[SceneImage], cfg: Mapping[str
     return result
 
 
-def _words(v: ViewAgreement) -> str:
-    if v.coverage < 0.2 or not np.isfinite(v.agreement):
+def _words(v: ViewAgreement, min_coverage: float) -> str:
+    if v.coverage < min_coverage or not np.isfinite(v.agreement):
         return f"sees {100 * v.coverage:.0f} % of its image filled by the cloud"
     return f"agreement {v.agreement:.2f}"
 

@@ -88,18 +88,24 @@ def _option_error(e: InvalidInputError) -> InvalidInputError:
                              **e.details)
 
 
+def _prior_option(text: str | None) -> Any:
+    """The ``--prior`` JSON as a core.pose.prior.PosePrior (None without one)."""
+    from core.pose.prior import PosePrior
+
+    doc = _json_object(text, "--prior", '{"position": [0, 0, 1.5], "radius_m": 1}')
+    return PosePrior.from_mapping(doc) if doc is not None else None
+
+
 def _localize_query(a: argparse.Namespace) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
     """localize's work, shared with visualize: (image (H, W, 3) BGR, core.query.intrinsics
     Intrinsics, distortion or None, LocalizationResult, the JSON answer)."""
     from core.io.exif import read_exif
     from core.io.scenes import decode_image
     from core.map.mapio import load_map
-    from core.pose.prior import PosePrior
     from core.query.intrinsics import check_pairs, parse_distortion, resolve_query_camera
     from core.query.localize import localize_image
 
-    doc = _json_object(a.prior, "--prior", '{"position": [0, 0, 1.5], "radius_m": 1}')
-    prior = PosePrior.from_mapping(doc) if doc is not None else None
+    prior = _prior_option(a.prior)
     try:
         check_pairs(a.fx, a.fy, a.cx, a.cy)
         dist = parse_distortion(a.dist)
@@ -164,13 +170,11 @@ def cmd_visualize(a: argparse.Namespace) -> int:
 
 def cmd_localize_batch(a: argparse.Namespace) -> int:
     from core.map.mapio import load_map
-    from core.pose.prior import PosePrior
     from core.query.batch import localize_batch, read_query_list, write_poses
 
     # before loading the map: list and prior errors come at once
     queries = read_query_list(a.queries, bare=a.intrinsics == "unknown", image_dir=a.image_dir)
-    doc = _json_object(a.prior, "--prior", '{"position": [0, 0, 1.5], "radius_m": 1}')
-    prior = PosePrior.from_mapping(doc) if doc is not None else None
+    prior = _prior_option(a.prior)
     m = load_map(a.map_dir)
     results = list(localize_batch(m, queries, progress=console_progress(),
                                   intrinsics=a.intrinsics, prior=prior))

@@ -41,16 +41,23 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 @dataclass(frozen=True)
 class RenderedView:
-    """A localization picture. ``png``: its PNG bytes; ``image``: the same picture, (H', W', 3)
-    BGR uint8; ``depth``: (h, w) float32 metres of the rendered panel, the depth along the
-    camera's z axis of the nearest point drawn at each pixel, NaN where none is (all NaN
-    without a pose); ``camera``: the panels' intrinsics (the query's, scaled to ``max_side``;
-    the query's own when the photo is no larger), which ``depth``'s pixels follow."""
+    """A localization picture. ``image``: the picture, (H', W', 3) BGR uint8 (``png`` and
+    ``jpeg()`` encode it when asked); ``depth``: (h, w) float32 metres of the rendered panel,
+    the depth along the camera's z axis of the nearest point drawn at each pixel, NaN where
+    none is (all NaN without a pose); ``camera``: the panels' intrinsics (the query's, scaled
+    to ``max_side``; the query's own when the photo is no larger), which ``depth``'s pixels
+    follow."""
 
-    png: bytes
     image: np.ndarray
     depth: np.ndarray
     camera: Camera
+
+    @property
+    def png(self) -> bytes:
+        return encode_png(self.image)
+
+    def jpeg(self, quality: int = 85) -> bytes:
+        return encode_jpeg(self.image, quality)
 
 
 def encode_png(image: np.ndarray) -> bytes:
@@ -60,6 +67,16 @@ def encode_png(image: np.ndarray) -> bytes:
     ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 6])
     if not ok:
         raise InvalidInputError(f"cannot encode a {image.shape} picture as PNG")
+    return buf.tobytes()
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 85) -> bytes:
+    """(H, W[, 3]) uint8 image (BGR) -> JPEG bytes of ``quality`` (1-100)."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise InvalidInputError("a picture must be a (H, W[, 3]) uint8 array")
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise InvalidInputError(f"cannot encode a {image.shape} picture as JPEG")
     return buf.tobytes()
 
 
@@ -172,8 +189,7 @@ def render_localization(cloud: PointCloud, image: np.ndarray, camera: Camera,
                  f"{result.num_keypoints} keypoints, {result.num_matches} matches, "
                  f"{result.num_inliers} inliers, confidence {_conf(result.confidence):.2f}"]
         picture = _stack([_label(photo, "photo")], lines)
-        return RenderedView(encode_png(picture), picture,
-                            np.full(photo.shape[:2], np.nan, np.float32), panel)
+        return RenderedView(picture, np.full(photo.shape[:2], np.nan, np.float32), panel)
     origin = np.asarray(cloud.origin, np.float64)
     cam_from_map = Pose(pose.R, pose.t + pose.R @ origin)  # x_cam = R (x_map + origin) + t
     depth, colour = render_points(cloud, cam_from_map, panel, point_size_m)
@@ -185,7 +201,7 @@ def render_localization(cloud: PointCloud, image: np.ndarray, camera: Camera,
     picture = _stack([_label(photo, "photo"),
                       _label(colour, "cloud from the estimated pose"),
                       _label(overlay, "inliers (green), reprojected 3D points (red)")], lines)
-    return RenderedView(encode_png(picture), picture, depth, panel)
+    return RenderedView(picture, depth, panel)
 
 
 def _conf(c: float) -> float:
